@@ -1,0 +1,517 @@
+"""The conversion driver every converter shares: ``python -m converters.<dataset> --root RAW --out shards/``.
+
+How a run works, for part I of N (default 0 of 1):
+
+1. The converter lists its scenes (sorted). Part I takes every N-th scene starting at I
+   (round-robin over the sorted list: deterministic, disjoint, balanced). ``--scenes`` limits which
+   scenes are converted in this run; scenes already converted stay.
+2. Each scene is converted in a worker process into a *staging* tar under
+   ``<out>/<dataset>/.staging-pIIIofNNN/`` (temporary name, then rename; a JSON file written last
+   marks it complete). A scene that fails is recorded with the file and the reason.
+3. The main process packs staged scenes, in scene order, into shards
+   ``<dataset>-pIIIofNNN-KKKKKK.tar`` of about ``--shard-size`` bytes by copying their tar bytes
+   verbatim. A scene starts a new shard when it would not fit in the current one but fits in an
+   empty one; a scene larger than a shard continues in the next shard, so a scene's frames are
+   always contiguous in one shard sequence. Shards are written as ``.tmp`` and renamed when closed.
+4. After every closed shard the part manifest ``index-part-III-of-NNN.json`` is rewritten
+   atomically; at the end ``index.json`` and ``failures.json`` are merged from all parts present.
+
+Resume and determinism: packing is a pure function of the ordered list of converted scenes, so a
+re-run keeps the closed shards that are still a prefix of what a fresh run would write, repacks
+the rest (salvaging already-converted scenes from their shards, not re-converting them) and gives
+byte-identical shards. Changing an option that changes bytes (converter version, --max-side,
+--jpeg-quality, --shard-size) discards the part's previous output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import glob
+import importlib
+import multiprocessing
+import os
+import re
+import shutil
+import sys
+import time
+import traceback
+from typing import Iterator
+
+from tqdm import tqdm
+
+from datasets import format as fmt
+from datasets import manifest as mf
+from datasets import tarfiles
+from datasets.encode import FrameError, encode_frame
+from datasets.format import SceneRef
+from datasets.resize import downscale_frame
+
+from .base import ConversionError, Converter, ConverterConfig
+
+DEFAULT_SHARD_BYTES = 1_000_000_000
+CRASH_ENV = "MAPSHARDS_CRASH_AFTER_SCENES"  # tests: simulate a kill after packing this many scenes
+
+
+class SimulatedCrash(RuntimeError):
+    pass
+
+
+@dataclasses.dataclass
+class RunOptions:
+    out: str = "shards"
+    scenes: list[str] | None = None
+    workers: int = 1
+    part: int = 0
+    of: int = 1
+    max_side: int | None = None
+    shard_bytes: int = DEFAULT_SHARD_BYTES
+    jpeg_quality: int = 95
+    progress: bool = True
+
+
+@dataclasses.dataclass
+class Summary:
+    dataset: str
+    converted: int = 0
+    skipped: int = 0
+    failed: int = 0
+    frames: int = 0
+    shards: int = 0
+    bytes: int = 0
+    seconds: float = 0.0
+    failures: list = dataclasses.field(default_factory=list)
+    out_dir: str = ""
+
+    @property
+    def exit_code(self) -> int:
+        return 1 if self.failed else 0
+
+    def line(self) -> str:
+        s = (f"{self.dataset}: {self.converted} scenes converted, {self.skipped} already done, "
+             f"{self.failed} failed; {self.frames} frames in {self.shards} shards "
+             f"({self.bytes / 1e6:.1f} MB) in {self.seconds:.1f} s -> {self.out_dir}")
+        if self.failed:
+            s += f"; failures listed in {os.path.join(self.out_dir, fmt.FAILURES_NAME)}"
+        return s
+
+
+# ---------------------------------------------------------------- staging (worker side)
+
+def _fingerprint(converter: Converter, opts: RunOptions) -> dict:
+    return {"schema_version": fmt.SCHEMA_VERSION, "converter_version": converter.version,
+            "max_side": opts.max_side, "jpeg_quality": opts.jpeg_quality, "shard_bytes": opts.shard_bytes}
+
+
+def _staging_paths(staging_dir: str, scene: SceneRef) -> tuple[str, str]:
+    base = os.path.join(staging_dir, scene.key)
+    return base + ".tar", base + ".json"
+
+
+def _failure(scene: SceneRef, file, reason: str) -> dict:
+    return {"scene": scene.name, "file": file, "error": reason}
+
+
+def stage_scene(converter: Converter, scene: SceneRef, staging_dir: str, opts: RunOptions) -> dict:
+    """Convert one scene into a staging tar. Returns {"ok": entry} or {"failed": failure record}."""
+    tar_path, json_path = _staging_paths(staging_dir, scene)
+    tmp = tar_path + f".tmp-{os.getpid()}"
+    writer = tarfiles.HashingWriter(tmp)
+    rows, frames_with_depth, current = [], 0, None
+    try:
+        seen = set()
+        for frame in converter.read_scene(scene):
+            current = frame
+            if opts.max_side:
+                frame = downscale_frame(frame, opts.max_side)
+            key, members = encode_frame(frame, dataset=converter.name, scene=scene,
+                                        is_metric=converter.is_metric, is_synthetic=converter.is_synthetic,
+                                        converter_version=converter.version, jpeg_quality=opts.jpeg_quality)
+            if key in seen:
+                raise FrameError(f"frame {frame.name!r}: duplicate sample key {key!r}")
+            seen.add(key)
+            data = tarfiles.sample_bytes(key, members)
+            offset = writer.write(data)
+            rows.append([frame.name, key.split("__", 1)[1], None, offset, len(data)])
+            frames_with_depth += frame.depth is not None
+        min_frames = getattr(converter, "min_frames", 1)
+        if len(rows) < min_frames:
+            raise ConversionError(None, f"scene has {len(rows)} valid frames; at least {min_frames} needed")
+        writer.close()
+    except ConversionError as exc:
+        writer.abort()
+        return {"failed": _failure(scene, exc.file, exc.reason)}
+    except FrameError as exc:
+        writer.abort()
+        files = current.source_files if current is not None else []
+        return {"failed": _failure(scene, ", ".join(files) or None, str(exc))}
+    except Exception as exc:  # a bug or an unexpected library error: report, never kill the run
+        writer.abort()
+        file = getattr(exc, "filename", None)
+        if file and os.path.isabs(str(file)):
+            file = os.path.relpath(file, converter.root)
+        where = traceback.extract_tb(exc.__traceback__)[-1]
+        return {"failed": _failure(scene, file, f"{type(exc).__name__}: {exc} "
+                                                f"(at {os.path.basename(where.filename)}:{where.lineno})")}
+    os.replace(tmp, tar_path)
+    entry = {"key": scene.key, "split": scene.split, "is_metric": converter.is_metric,
+             "has_depth": frames_with_depth > 0, "frames_with_depth": frames_with_depth,
+             "frame_count": len(rows), "frame_columns": list(fmt.FRAME_COLUMNS), "frames": rows}
+    mf.write_json_atomic(json_path, {"fingerprint": _fingerprint(converter, opts), "entry": entry,
+                                     "bytes": writer.size - len(tarfiles.END_OF_ARCHIVE)})
+    return {"ok": entry}
+
+
+def _converter_from_path(path: str, config) -> Converter:
+    module, _, qual = path.partition(":")
+    return getattr(importlib.import_module(module), qual)(config)
+
+
+def _worker(job):
+    cls_path, config, scene, staging_dir, opts = job
+    return stage_scene(_converter_from_path(cls_path, config), scene, staging_dir, opts)
+
+
+# ---------------------------------------------------------------- packing (main process)
+
+class Packer:
+    """Appends staged scenes to shards in order; closes a shard when the next piece would overflow it."""
+
+    def __init__(self, out_dir: str, prefix: str, target_bytes: int, next_index: int, on_close):
+        self.out_dir, self.prefix, self.target = out_dir, prefix, target_bytes
+        self.index = next_index
+        self.on_close = on_close
+        self.writer: tarfiles.HashingWriter | None = None
+        self.name = None
+        self.samples = 0
+        self.scenes_in_shard: list[str] = []
+
+    def _open(self):
+        self.name = f"{self.prefix}-{self.index:06d}.tar"
+        self.writer = tarfiles.HashingWriter(os.path.join(self.out_dir, self.name + ".tmp"))
+        self.samples, self.scenes_in_shard = 0, []
+
+    def close_shard(self):
+        if self.writer is None:
+            return
+        sha = self.writer.close()
+        final = os.path.join(self.out_dir, self.name)
+        os.replace(self.writer.path, final)
+        record = {"name": self.name, "bytes": self.writer.size, "sha256": sha, "samples": self.samples,
+                  "scenes": self.scenes_in_shard}
+        self.writer = None
+        self.index += 1
+        self.on_close(record)
+
+    def add_scene(self, scene_name: str, tar_path: str, entry: dict, scene_bytes: int) -> None:
+        w = self.writer
+        if w is not None and self.samples and w.size + scene_bytes > self.target >= scene_bytes:
+            self.close_shard()
+        with open(tar_path, "rb") as src:
+            for row in entry["frames"]:
+                _, _, _, offset, length = row
+                if self.writer is None:
+                    self._open()
+                elif self.samples and self.writer.size + length > self.target:
+                    self.close_shard()
+                    self._open()
+                if not self.scenes_in_shard or self.scenes_in_shard[-1] != scene_name:
+                    self.scenes_in_shard.append(scene_name)
+                src.seek(offset)
+                data = src.read(length)
+                if len(data) != length:
+                    raise ValueError(f"{tar_path}: staged scene truncated")
+                row[2], row[3] = self.name, self.writer.write(data)
+                self.samples += 1
+
+
+def _salvage(out_dir: str, staging_dir: str, scene: SceneRef, entry: dict, fingerprint: dict) -> None:
+    """Copy a committed scene's frames out of its shards back into a staging tar (no re-conversion)."""
+    tar_path, json_path = _staging_paths(staging_dir, scene)
+    writer = tarfiles.HashingWriter(tar_path + ".tmp-salvage")
+    rows = []
+    for name, key, shard, offset, length in entry["frames"]:
+        data = tarfiles.read_span(os.path.join(out_dir, shard), offset, length)
+        rows.append([name, key, None, writer.write(data), length])
+    writer.close()
+    os.replace(writer.path, tar_path)
+    mf.write_json_atomic(json_path, {"fingerprint": fingerprint, "entry": dict(entry, frames=rows),
+                                     "bytes": writer.size - len(tarfiles.END_OF_ARCHIVE)})
+
+
+# ---------------------------------------------------------------- the run
+
+def _load_staged(staging_dir: str, scene: SceneRef, fingerprint: dict):
+    tar_path, json_path = _staging_paths(staging_dir, scene)
+    if not (os.path.exists(json_path) and os.path.exists(tar_path)):
+        return None
+    try:
+        info = mf.read_json(json_path)
+    except ValueError:
+        return None
+    if info.get("fingerprint") != fingerprint:
+        return None
+    return info
+
+
+def _remove_other_partitionings(out_dir: str, dataset: str, of: int) -> None:
+    """A run with N parts supersedes the output of any run with a different number of parts."""
+    for (i, n), path in mf.part_files(out_dir).items():
+        if n != of:
+            os.remove(path)
+    for path in glob.glob(os.path.join(out_dir, f"{dataset}-p*of*-*.tar*")):
+        m = re.search(r"-p(\d{3})of(\d{3})-", os.path.basename(path))
+        if m and int(m.group(2)) != of:
+            os.remove(path)
+    for path in glob.glob(os.path.join(out_dir, ".staging-p*of*")):
+        if not path.endswith(f"of{of:03d}"):
+            shutil.rmtree(path, ignore_errors=True)
+
+
+def run(converter: Converter, opts: RunOptions) -> Summary:
+    """Convert (part of) a dataset; see the module docstring. Returns the run's summary."""
+    t0 = time.time()
+    name = converter.name
+    out_dir = os.path.join(opts.out, name)
+    os.makedirs(out_dir, exist_ok=True)
+    summary = Summary(dataset=name, out_dir=out_dir)
+    if not 0 <= opts.part < opts.of:
+        raise ValueError(f"--part {opts.part}/{opts.of}: need 0 <= I < N")
+
+    all_scenes = sorted(converter.list_scenes(), key=lambda s: s.name)
+    keys = {}
+    for s in all_scenes:
+        if s.key in keys:
+            raise ValueError(f"scenes {keys[s.key]!r} and {s.name!r} map to the same key {s.key!r}")
+        keys[s.key] = s.name
+    part_scenes = [s for i, s in enumerate(all_scenes) if i % opts.of == opts.part]
+    wanted = set(opts.scenes) if opts.scenes else None
+    if wanted:
+        unknown = wanted - {s.name for s in all_scenes}
+        if unknown:
+            raise ValueError(f"--scenes: no such scenes {sorted(unknown)} (the converter found {len(all_scenes)})")
+
+    _remove_other_partitionings(out_dir, name, opts.of)
+    fingerprint = _fingerprint(converter, opts)
+    prefix = mf.shard_prefix(name, opts.part, opts.of)
+    part_path = os.path.join(out_dir, mf.part_file_name(opts.part, opts.of))
+    staging_dir = os.path.join(out_dir, f".staging-p{opts.part:03d}of{opts.of:03d}")
+    os.makedirs(staging_dir, exist_ok=True)
+    for stale in glob.glob(os.path.join(out_dir, f"{prefix}-*.tar.tmp")) + glob.glob(os.path.join(staging_dir, "*.tmp-*")):
+        os.remove(stale)
+
+    old = mf.read_json(part_path) if os.path.exists(part_path) else None
+    if old is not None and old.get("options") != fingerprint:
+        tqdm.write(f"{name}: options changed since the last run of this part; converting it again")
+        for s in old["shards"]:
+            p = os.path.join(out_dir, s["name"])
+            if os.path.exists(p):
+                os.remove(p)
+        shutil.rmtree(staging_dir, ignore_errors=True)
+        os.makedirs(staging_dir)
+        old = None
+    committed: dict[str, dict] = dict(old["scenes"]) if old else {}
+    old_failures = {f["scene"]: f for f in old["failures"]} if old else {}
+    by_name = {s.name: s for s in part_scenes}
+
+    staged = {s.name for s in part_scenes if s.name not in committed and _load_staged(staging_dir, s, fingerprint)}
+    attempt = {s.name for s in part_scenes if s.name not in committed and s.name not in staged
+               and (wanted is None or s.name in wanted)}
+
+    # Keep the closed shards that a fresh run would write identically; dissolve the rest.
+    # A scene that will not be in the output whatever happens (not done, not staged, not
+    # attempted now) may be skipped over; anything else out of order ends the kept prefix.
+    order = [s.name for s in part_scenes]
+    old_shards = old["shards"] if old else []
+    matched, pos = set(), 0
+    for sc in [sc for s in old_shards for sc in s["scenes"]]:
+        if sc in matched:
+            continue  # the same scene continuing in the next shard
+        while pos < len(order) and order[pos] != sc and order[pos] not in committed \
+                and order[pos] not in staged and order[pos] not in attempt:
+            pos += 1
+        if sc not in committed or pos >= len(order) or order[pos] != sc:
+            break
+        matched.add(sc)
+        pos += 1
+    kept = []
+    for shard in old_shards:
+        if not all(sc in matched for sc in shard["scenes"]):
+            break
+        kept.append(shard)
+    # The kept prefix must end at a scene boundary (a scene continuing in a dissolved shard goes).
+    while kept and any(r[2] not in {k["name"] for k in kept} for r in committed[kept[-1]["scenes"][-1]]["frames"]):
+        kept.pop()
+    kept_names = {k["name"] for k in kept}
+    kept_scenes = {sc for k in kept for sc in k["scenes"]}
+    dissolved = [s for s in (old["shards"] if old else []) if s["name"] not in kept_names]
+    if dissolved:
+        index_path = os.path.join(out_dir, fmt.MANIFEST_NAME)
+        if os.path.exists(index_path):
+            os.remove(index_path)  # stale until this part is done; readers fall back to the parts
+        for sc in sorted({sc for s in dissolved for sc in s["scenes"]}):
+            if sc in committed and sc not in kept_scenes and sc in by_name:
+                _salvage(out_dir, staging_dir, by_name[sc], committed[sc], fingerprint)
+                staged.add(sc)
+    committed = {k: v for k, v in committed.items() if k in kept_scenes}
+
+    state = {"shards": list(kept), "scenes": dict(committed)}
+    failures: dict[str, dict] = {k: v for k, v in old_failures.items() if k not in attempt and k in by_name
+                                 and k not in committed and k not in staged}
+    pending_commit: list[tuple[str, dict]] = []
+
+    def write_part(complete: bool):
+        doc = {"schema_version": fmt.SCHEMA_VERSION, "dataset": name, "license": converter.license,
+               "is_metric": converter.is_metric, "is_synthetic": converter.is_synthetic,
+               "converter_version": converter.version, "options": fingerprint,
+               "covisibility": {"dir": fmt.COVISIBILITY_DIR}, "part": opts.part, "of": opts.of,
+               "complete": complete, "shards": state["shards"], "scenes": dict(sorted(state["scenes"].items())),
+               "failures": sorted(failures.values(), key=lambda f: f["scene"])}
+        mf.write_json_atomic(part_path, doc)
+
+    def on_close(record):
+        state["shards"].append(record)
+        closed = {s["name"] for s in state["shards"]}
+        still = []
+        for sc, entry in pending_commit:
+            if all(r[2] in closed for r in entry["frames"]):
+                state["scenes"][sc] = entry
+                for p in _staging_paths(staging_dir, by_name[sc]):
+                    if os.path.exists(p):
+                        os.remove(p)
+            else:
+                still.append((sc, entry))
+        pending_commit[:] = still
+        write_part(complete=False)
+
+    write_part(complete=False)
+    for s in dissolved:
+        p = os.path.join(out_dir, s["name"])
+        if os.path.exists(p):
+            os.remove(p)
+    packer = Packer(out_dir, prefix, opts.shard_bytes, len(kept), on_close)
+
+    todo = [s for s in part_scenes if s.name not in kept_scenes and (s.name in staged or s.name in attempt)]
+    summary.skipped = len(kept_scenes) + len(staged)
+    cls_path = f"{type(converter).__module__}:{type(converter).__qualname__}"
+    jobs = [(cls_path, converter.config, s, staging_dir, opts) for s in todo if s.name in attempt]
+    crash_after = int(os.environ.get(CRASH_ENV, "0") or 0)
+    packed = 0
+
+    def results() -> Iterator[dict]:
+        if opts.workers > 1 and len(jobs) > 1:
+            ctx = multiprocessing.get_context("spawn")
+            with ctx.Pool(min(opts.workers, len(jobs))) as pool:
+                yield from pool.imap(_worker, jobs, chunksize=1)
+        else:
+            for job in jobs:
+                yield stage_scene(converter, job[2], staging_dir, opts)
+
+    res_iter = results()
+    bar = tqdm(todo, desc=name, unit="scene", disable=not opts.progress, dynamic_ncols=True)
+    for scene in bar:
+        if scene.name in attempt:
+            result = next(res_iter)
+            if "failed" in result:
+                failures[scene.name] = result["failed"]
+                summary.failed += 1
+                tqdm.write(f"FAILED {name}/{scene.name}: {result['failed']['file']}: {result['failed']['error']}")
+                continue
+            summary.converted += 1
+        info = _load_staged(staging_dir, scene, fingerprint)
+        entry = info["entry"]
+        packer.add_scene(scene.name, _staging_paths(staging_dir, scene)[0], entry, info["bytes"])
+        pending_commit.append((scene.name, entry))
+        failures.pop(scene.name, None)
+        packed += 1
+        bar.set_postfix(frames=sum(e["frame_count"] for _, e in pending_commit) +
+                        sum(e["frame_count"] for e in state["scenes"].values()))
+        if crash_after and packed >= crash_after:
+            raise SimulatedCrash(f"simulated crash after {packed} scenes")
+    bar.close()
+    packer.close_shard()
+    assert not pending_commit, "every packed scene is committed once the last shard closes"
+    write_part(complete=True)
+    shutil.rmtree(staging_dir, ignore_errors=True)
+    mf.write_json_atomic(os.path.join(out_dir, f"failures-part-{opts.part:03d}-of-{opts.of:03d}.json"),
+                         sorted(failures.values(), key=lambda f: f["scene"]), indent=1)
+    if len(mf.part_files(out_dir)) == opts.of:
+        mf.merge(out_dir, require_complete=False)
+
+    summary.failed = len(failures)
+    summary.failures = sorted(failures.values(), key=lambda f: f["scene"])
+    summary.frames = sum(e["frame_count"] for e in state["scenes"].values())
+    summary.shards = len(state["shards"])
+    summary.bytes = sum(s["bytes"] for s in state["shards"])
+    summary.seconds = time.time() - t0
+    return summary
+
+
+# ---------------------------------------------------------------- command line
+
+def parse_size(text: str) -> int:
+    m = re.fullmatch(r"\s*([0-9.]+)\s*([kKmMgGtT]?)[bB]?\s*", str(text))
+    if not m:
+        raise argparse.ArgumentTypeError(f"not a size: {text!r} (e.g. 1GB, 500MB, 1000000)")
+    mult = {"": 1, "k": 1e3, "m": 1e6, "g": 1e9, "t": 1e12}[m.group(2).lower()]
+    return int(float(m.group(1)) * mult)
+
+
+def parse_part(text: str) -> tuple[int, int]:
+    m = re.fullmatch(r"(\d+)/(\d+)", text)
+    if not m or not 0 <= int(m.group(1)) < int(m.group(2)):
+        raise argparse.ArgumentTypeError(f"--part wants I/N with 0 <= I < N, got {text!r}")
+    return int(m.group(1)), int(m.group(2))
+
+
+def _config_arguments(ap: argparse.ArgumentParser, config_class) -> list[str]:
+    names = []
+    for f in dataclasses.fields(config_class):
+        if f.name == "root":
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default if f.default is not dataclasses.MISSING else None
+        if isinstance(default, bool):
+            ap.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default)
+        else:
+            typ = type(default) if default is not None and not isinstance(default, (list, tuple)) else str
+            ap.add_argument(flag, dest=f.name, type=typ, default=default, help=f"(default {default!r})")
+        names.append(f.name)
+    return names
+
+
+def build_parser(converter_cls) -> tuple[argparse.ArgumentParser, list[str]]:
+    ap = argparse.ArgumentParser(prog=f"python -m converters.{converter_cls.name}",
+                                 description=(converter_cls.__doc__ or "").strip().split("\n")[0])
+    ap.add_argument("--root", required=True, help="the raw dataset folder, as distributed")
+    ap.add_argument("--out", default="shards", help="output root; writes <out>/%s/" % converter_cls.name)
+    ap.add_argument("--scenes", nargs="+", default=None, help="convert only these scenes (names or comma lists)")
+    ap.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    ap.add_argument("--part", type=parse_part, default=(0, 1), metavar="I/N",
+                    help="convert the I-th of N disjoint scene partitions (job arrays)")
+    ap.add_argument("--max-side", type=int, default=None, help="downscale so the longer side is at most this (px)")
+    ap.add_argument("--shard-size", type=parse_size, default=DEFAULT_SHARD_BYTES, help="target shard size (default 1GB)")
+    ap.add_argument("--jpeg-quality", type=int, default=95, help="quality when an image must be re-encoded")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return ap, _config_arguments(ap, converter_cls.config_class)
+
+
+def main(converter_cls, argv=None) -> int:
+    ap, config_fields = build_parser(converter_cls)
+    args = ap.parse_args(argv)
+    if not os.path.isdir(args.root):
+        print(f"error: --root {args.root!r} is not a folder", file=sys.stderr)
+        return 2
+    config = converter_cls.config_class(root=args.root, **{k: getattr(args, k) for k in config_fields})
+    scenes = [x for item in args.scenes for x in item.split(",") if x] if args.scenes else None
+    opts = RunOptions(out=args.out, scenes=scenes, workers=args.workers, part=args.part[0], of=args.part[1],
+                      max_side=args.max_side, shard_bytes=args.shard_size, jpeg_quality=args.jpeg_quality,
+                      progress=not args.no_progress)
+    try:
+        summary = run(converter_cls(config), opts)
+    except (ValueError, ConversionError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(summary.line())
+    return summary.exit_code
+

@@ -1,0 +1,133 @@
+"""Turn a ``Frame`` into the members of one webdataset sample, checking it on the way.
+
+Every check here is a contract of the shard format: a frame that fails one raises
+``FrameError`` and the driver reports the scene as failed instead of writing bad data.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from . import format as fmt
+from . import io
+from .geometry import rotation_error
+
+
+class FrameError(ValueError):
+    """A frame violates the shard contract (shape, finiteness, rotation, intrinsics)."""
+
+
+def _fail(frame: fmt.Frame, what: str):
+    raise FrameError(f"frame {frame.name!r}: {what}")
+
+
+def check_camera(frame: fmt.Frame) -> tuple[np.ndarray, np.ndarray]:
+    T = np.asarray(frame.world_from_cam, dtype=np.float64)
+    K = np.asarray(frame.K, dtype=np.float64)
+    if T.shape != (4, 4) or K.shape != (3, 3):
+        _fail(frame, f"world_from_cam must be 4x4 and K 3x3, got {T.shape} and {K.shape}")
+    if not (np.isfinite(T).all() and np.isfinite(K).all()):
+        _fail(frame, "non-finite value in world_from_cam or K")
+    if not np.allclose(T[3], [0, 0, 0, 1]):
+        _fail(frame, f"world_from_cam last row must be 0 0 0 1, got {T[3].tolist()}")
+    err, det = rotation_error(T[:3, :3])
+    if err > 1e-4 or abs(det - 1) > 1e-4:
+        _fail(frame, f"world_from_cam rotation is not proper (orthonormality error {err:.2e}, det {det:+.4f})")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        _fail(frame, f"focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
+    if not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
+        _fail(frame, f"K must be upper-triangular with last row 0 0 1, got {K.tolist()}")
+    return T, K
+
+
+def encode_frame(frame: fmt.Frame, *, dataset: str, scene: fmt.SceneRef, is_metric: bool,
+                 is_synthetic: bool, converter_version: str, jpeg_quality: int = 95,
+                 ) -> tuple[str, list[tuple[str, bytes]]]:
+    """Encode one frame into (sample key, [(field, bytes), ...]) in tar member order.
+
+    The original image bytes are passed through untouched when the converter hands bytes;
+    arrays are encoded as JPEG (``jpeg_quality``) or PNG per ``frame.image_format``.
+    """
+    T, K = check_camera(frame)
+    members: list[tuple[str, bytes]] = []
+
+    if isinstance(frame.image, (bytes, bytearray)):
+        image_bytes = bytes(frame.image)
+        image_format = frame.image_format or io.sniff_image_format(image_bytes)
+        try:
+            width, height = io.image_size(image_bytes)
+        except ValueError as exc:
+            _fail(frame, str(exc))
+    else:
+        rgb = np.asarray(frame.image)
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            _fail(frame, f"image array must be (H, W, 3) uint8 RGB, got {rgb.dtype} {rgb.shape}")
+        image_format = frame.image_format or "jpg"
+        image_bytes = io.encode_image(rgb, image_format, jpeg_quality)
+        height, width = rgb.shape[:2]
+    if image_format not in ("jpg", "png"):
+        _fail(frame, f"image format must be jpg or png, got {image_format!r}")
+    if (frame.width, frame.height) not in ((None, None), (width, height)):
+        _fail(frame, f"declared size {frame.width}x{frame.height} but image is {width}x{height}")
+
+    has_depth = frame.depth is not None
+    depth_bytes = valid_bytes = None
+    if has_depth:
+        depth = np.asarray(frame.depth)
+        if depth.shape != (height, width):
+            _fail(frame, f"depth is {depth.shape[1]}x{depth.shape[0]} but image is {width}x{height}")
+        depth = depth.astype(np.float32)
+        if not np.isfinite(depth).all():
+            _fail(frame, f"depth has {int((~np.isfinite(depth)).sum())} non-finite values (map them to 0 = invalid)")
+        if (depth < 0).any():
+            _fail(frame, f"depth has {int((depth < 0).sum())} negative values")
+        valid = depth > 0 if frame.valid is None else np.asarray(frame.valid, dtype=bool)
+        if valid.shape != depth.shape:
+            _fail(frame, f"valid mask shape {valid.shape} != depth shape {depth.shape}")
+        valid = valid & (depth > 0)
+        depth = np.where(valid, depth, 0).astype(np.float32)
+        depth_bytes = io.encode_exr_depth(depth)
+        valid_bytes = io.encode_mask_png(valid)
+
+    mask_members = []
+    for name in sorted(frame.masks):
+        mask = np.asarray(frame.masks[name])
+        if mask.shape != (height, width):
+            _fail(frame, f"mask {name!r} shape {mask.shape} != image ({height}, {width})")
+        mask_members.append((fmt.mask_field(name), io.encode_mask_png(mask)))
+
+    frame_key = fmt.safe_key(frame.name)
+    meta = {
+        "schema_version": fmt.SCHEMA_VERSION,
+        "dataset": dataset,
+        "scene": scene.name,
+        "scene_key": scene.key,
+        "frame": frame.name,
+        "frame_key": frame_key,
+        "split": scene.split,
+        "width": width,
+        "height": height,
+        "K": K.tolist(),
+        "world_from_cam": T.tolist(),
+        "camera_model": "PINHOLE",
+        "has_depth": has_depth,
+        "depth_kind": fmt.DEPTH_KIND,
+        "depth_unit": "m" if is_metric else "arbitrary",
+        "is_metric": bool(is_metric),
+        "is_synthetic": bool(is_synthetic),
+        "image_format": image_format,
+        "masks": sorted(frame.masks),
+        "source_files": list(frame.source_files),
+        "transforms": list(frame.transforms),
+        "converter_version": converter_version,
+        "extra": frame.extra,
+    }
+    members.append((fmt.META_FIELD, json.dumps(meta, sort_keys=True, separators=(",", ":")).encode()))
+    members.append((f"image.{image_format}", image_bytes))
+    if has_depth:
+        members.append((fmt.DEPTH_FIELD, depth_bytes))
+        members.append((fmt.VALID_FIELD, valid_bytes))
+    members.extend(mask_members)
+    return fmt.sample_key(scene.key, frame_key), members

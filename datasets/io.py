@@ -1,0 +1,184 @@
+"""File codecs: PFM, EXR (through OpenEXR), PNG masks and 16-bit PNG, JPEG.
+
+Every decoder takes bytes or a path and raises ``ValueError`` with a message naming what is
+wrong; callers add the file name. Nothing here can execute code from the data.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+
+import cv2
+import numpy as np
+import OpenEXR
+
+# Depth is stored as 32-bit float EXR, one channel "Z", ZIP compression (lossless).
+EXR_DEPTH_CHANNEL = "Z"
+
+
+def _read(src) -> bytes:
+    if isinstance(src, (bytes, bytearray, memoryview)):
+        return bytes(src)
+    with open(src, "rb") as f:
+        return f.read()
+
+
+# ---------------------------------------------------------------- PFM
+
+_PFM_HEADER = re.compile(rb"^(PF|Pf)\s+(\d+)\s+(\d+)\s+([-+0-9.eE]+)\s")
+
+
+def read_pfm(src) -> np.ndarray:
+    """Read a PFM file into a top-row-first float32 array, (H, W) for ``Pf`` or (H, W, 3) for ``PF``.
+
+    PFM stores rows bottom-to-top; this function flips them so row 0 is the top of the image.
+    A negative scale means little-endian data.
+    """
+    data = _read(src)
+    m = _PFM_HEADER.match(data)
+    if not m:
+        raise ValueError("not a PFM file (header must be 'Pf'/'PF', width height, scale)")
+    channels = 3 if m.group(1) == b"PF" else 1
+    width, height, scale = int(m.group(2)), int(m.group(3)), float(m.group(4))
+    dtype = "<f4" if scale < 0 else ">f4"
+    count = width * height * channels
+    body = data[m.end():]
+    if len(body) < count * 4:
+        raise ValueError(f"PFM truncated: {len(body)} bytes of data, {count * 4} expected for {width}x{height}")
+    arr = np.frombuffer(body, dtype=dtype, count=count).astype(np.float32)
+    shape = (height, width, 3) if channels == 3 else (height, width)
+    return np.ascontiguousarray(arr.reshape(shape)[::-1])
+
+
+def write_pfm(path, array: np.ndarray) -> None:
+    """Write a top-row-first float32 (H, W) or (H, W, 3) array as little-endian PFM (rows bottom-up)."""
+    array = np.asarray(array, dtype="<f4")
+    kind = b"PF" if array.ndim == 3 else b"Pf"
+    header = kind + b"\n%d %d\n-1.0\n" % (array.shape[1], array.shape[0])
+    with open(path, "wb") as f:
+        f.write(header + np.ascontiguousarray(array[::-1]).tobytes())
+
+
+# ---------------------------------------------------------------- EXR
+
+def encode_exr_depth(depth: np.ndarray) -> bytes:
+    """Encode (H, W) depth as a single-channel float32 EXR ("Z", ZIP compression) in memory.
+
+    float32 keeps every converter's input exactly (no half-float rounding, no overflow to inf
+    above 65504), at the cost of larger files than half precision.
+    """
+    depth = np.ascontiguousarray(depth, dtype=np.float32)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be (H, W), got {depth.shape}")
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    buf = io.BytesIO()
+    with OpenEXR.File(header, {EXR_DEPTH_CHANNEL: depth}) as f:
+        f.write(buf)
+    return buf.getvalue()
+
+
+def decode_exr(src, channel: str | None = None) -> np.ndarray:
+    """Decode an EXR (bytes or path); returns the named channel, or the only one, as float32."""
+    stream = io.BytesIO(_read(src)) if not isinstance(src, (str, os.PathLike)) else str(src)
+    try:
+        with OpenEXR.File(stream, separate_channels=True) as f:
+            chans = f.channels()
+            if channel is None:
+                if len(chans) != 1:
+                    raise ValueError(f"EXR has channels {sorted(chans)}; name one")
+                channel = next(iter(chans))
+            if channel not in chans:
+                raise ValueError(f"EXR has no channel {channel!r} (has {sorted(chans)})")
+            return np.array(chans[channel].pixels, dtype=np.float32)
+    except ValueError:
+        raise
+    except Exception as exc:  # OpenEXR raises RuntimeError/OSError on corrupt data
+        raise ValueError(f"unreadable EXR: {exc}") from exc
+
+
+def decode_exr_depth(src) -> np.ndarray:
+    return decode_exr(src, EXR_DEPTH_CHANNEL)
+
+
+# ---------------------------------------------------------------- PNG / JPEG
+
+def encode_mask_png(mask: np.ndarray) -> bytes:
+    """Encode an (H, W) bool mask as an 8-bit grey PNG with values 0 and 255."""
+    mask = np.asarray(mask)
+    if mask.ndim != 2:
+        raise ValueError(f"mask must be (H, W), got {mask.shape}")
+    ok, buf = cv2.imencode(".png", (mask.astype(bool) * 255).astype(np.uint8))
+    if not ok:
+        raise ValueError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def decode_mask_png(src) -> np.ndarray:
+    arr = cv2.imdecode(np.frombuffer(_read(src), np.uint8), cv2.IMREAD_UNCHANGED)
+    if arr is None or arr.ndim != 2:
+        raise ValueError("unreadable mask PNG (expected one grey channel)")
+    return arr > 127
+
+
+def read_png_uint16(src) -> np.ndarray:
+    """Read a single-channel 16-bit PNG as uint16 (H, W) without any scaling."""
+    arr = cv2.imdecode(np.frombuffer(_read(src), np.uint8), cv2.IMREAD_UNCHANGED)
+    if arr is None:
+        raise ValueError("unreadable PNG")
+    if arr.dtype != np.uint16 or arr.ndim != 2:
+        raise ValueError(f"expected a 16-bit single-channel PNG, got {arr.dtype} {arr.shape}")
+    return arr
+
+
+def encode_png_uint16(array: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", np.asarray(array, dtype=np.uint16))
+    if not ok:
+        raise ValueError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def decode_image(src) -> np.ndarray:
+    """Decode a JPEG/PNG (bytes or path) to (H, W, 3) uint8 RGB; alpha is dropped, grey expanded."""
+    arr = cv2.imdecode(np.frombuffer(_read(src), np.uint8), cv2.IMREAD_UNCHANGED)
+    if arr is None:
+        raise ValueError("unreadable image")
+    if arr.dtype != np.uint8:
+        arr = (arr / 257).astype(np.uint8) if arr.dtype == np.uint16 else arr.astype(np.uint8)
+    if arr.ndim == 2:
+        arr = np.repeat(arr[:, :, None], 3, axis=2)
+    elif arr.shape[2] == 4:
+        arr = arr[:, :, :3]
+    return np.ascontiguousarray(arr[:, :, ::-1])
+
+
+def encode_image(rgb: np.ndarray, fmt: str = "jpg", jpeg_quality: int = 95) -> bytes:
+    """Encode (H, W, 3) uint8 RGB as JPEG (given quality) or lossless PNG."""
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"image must be (H, W, 3) uint8 RGB, got {rgb.dtype} {rgb.shape}")
+    bgr = np.ascontiguousarray(rgb[:, :, ::-1])
+    if fmt == "jpg":
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+    elif fmt == "png":
+        ok, buf = cv2.imencode(".png", bgr)
+    else:
+        raise ValueError(f"unknown image format {fmt!r}")
+    if not ok:
+        raise ValueError("image encoding failed")
+    return buf.tobytes()
+
+
+def image_size(data: bytes) -> tuple[int, int]:
+    """(width, height) of an encoded JPEG/PNG, decoding it fully (also proves it is readable)."""
+    rgb = decode_image(data)
+    return rgb.shape[1], rgb.shape[0]
+
+
+def sniff_image_format(data: bytes) -> str:
+    if data[:3] == b"\xff\xd8\xff":
+        return "jpg"
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return "png"
+    raise ValueError("image bytes are neither JPEG nor PNG")

@@ -1,0 +1,147 @@
+"""The dataset manifest (``index.json``) and its per-part pieces.
+
+A conversion run for part I of N writes ``index-part-III-of-NNN.json`` beside its shards after
+every closed shard; ``merge`` combines all N parts into ``index.json``. Readers use ``index.json``
+when it exists and otherwise combine whatever part files they find (``load``), so a dataset is
+readable while a job array is still running. Layout of both (schema_version 1):
+
+    {"schema_version": 1, "dataset": str, "license": str, "is_metric": bool,
+     "is_synthetic": bool, "converter_version": str, "options": {...},
+     "covisibility": {"dir": "covisibility"},
+     "parts": {"of": N, "done": [I, ...]},
+     "shards": [{"name", "bytes", "sha256", "samples", "part"}],
+     "scenes": {name: {"key", "split", "is_metric", "has_depth", "frame_count",
+                       "frame_columns": ["name", "key", "shard", "offset", "length"],
+                       "frames": [[name, key, shard_name, offset, length], ...]}},
+     "failures": [{"scene", "file", "error"}]}
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import re
+
+from . import format as fmt
+
+_PART_FILE = re.compile(r"^index-part-(\d{3})-of-(\d{3})\.json$")
+
+
+def part_file_name(part: int, of: int) -> str:
+    return f"index-part-{part:03d}-of-{of:03d}.json"
+
+
+def shard_prefix(dataset: str, part: int, of: int) -> str:
+    return f"{dataset}-p{part:03d}of{of:03d}"
+
+
+def write_json_atomic(path: str, obj, indent: int | None = None) -> None:
+    """Write JSON to ``path`` via a temporary file and rename, so readers never see half a file.
+
+    Compact by default: a manifest has one row per frame and may hold millions of them.
+    """
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=indent, sort_keys=True, separators=(",", ": ") if indent else (",", ":"))
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_json(path: str):
+    with open(path) as f:
+        return json.load(f)
+
+
+def part_files(folder: str) -> dict[tuple[int, int], str]:
+    out = {}
+    for path in glob.glob(os.path.join(folder, "index-part-*-of-*.json")):
+        m = _PART_FILE.match(os.path.basename(path))
+        if m:
+            out[(int(m.group(1)), int(m.group(2)))] = path
+    return out
+
+
+def combine(parts: list[dict]) -> dict:
+    """Combine part manifests of one dataset into one manifest (shards and scenes in part order)."""
+    if not parts:
+        raise ValueError("no manifest parts to combine")
+    parts = sorted(parts, key=lambda p: p["part"])
+    first = parts[0]
+    for p in parts:
+        for field in ("dataset", "schema_version", "converter_version", "options"):
+            if p[field] != first[field]:
+                raise ValueError(f"manifest parts disagree on {field}: {first[field]!r} vs {p[field]!r}")
+    out = {k: first[k] for k in ("schema_version", "dataset", "license", "is_metric", "is_synthetic",
+                                 "converter_version", "options", "covisibility")}
+    out["parts"] = {"of": first["of"], "done": sorted(p["part"] for p in parts if p.get("complete"))}
+    out["shards"] = [s for p in parts for s in p["shards"]]
+    out["scenes"] = {}
+    for p in parts:
+        for name, entry in p["scenes"].items():
+            if name in out["scenes"]:
+                raise ValueError(f"scene {name!r} appears in two manifest parts")
+            out["scenes"][name] = entry
+    out["scenes"] = dict(sorted(out["scenes"].items()))
+    out["failures"] = sorted((f for p in parts for f in p["failures"]), key=lambda f: f["scene"])
+    return out
+
+
+def merge(folder: str, require_complete: bool = True) -> dict:
+    """Combine the part manifests into ``index.json`` and ``failures.json`` (atomically).
+
+    With ``require_complete`` it raises ValueError when some of the N parts have not finished;
+    without, it merges what exists and ``parts.done`` says which parts are complete.
+    """
+    files = part_files(folder)
+    if not files:
+        raise ValueError(f"{folder}: no manifest parts (index-part-*-of-*.json)")
+    of = max(n for _, n in files)  # the newest run's partitioning is the one with files present
+    parts = [read_json(p) for (i, n), p in sorted(files.items()) if n == of]
+    missing = sorted(set(range(of)) - {p["part"] for p in parts if p.get("complete")})
+    if missing and require_complete:
+        raise ValueError(f"{folder}: parts {missing} of {of} have not finished")
+    manifest = combine(parts)
+    write_json_atomic(os.path.join(folder, fmt.MANIFEST_NAME), manifest)
+    write_json_atomic(os.path.join(folder, fmt.FAILURES_NAME), manifest["failures"], indent=1)
+    return manifest
+
+
+def load(folder: str) -> dict:
+    """The manifest of a converted dataset folder: ``index.json``, else the combined parts."""
+    path = os.path.join(folder, fmt.MANIFEST_NAME)
+    if os.path.exists(path):
+        manifest = read_json(path)
+    else:
+        files = part_files(folder)
+        if not files:
+            raise FileNotFoundError(f"{folder}: no {fmt.MANIFEST_NAME} and no manifest parts; is this a converted dataset?")
+        of = max(n for _, n in files)
+        manifest = combine([read_json(p) for (i, n), p in sorted(files.items()) if n == of])
+    if manifest.get("schema_version") != fmt.SCHEMA_VERSION:
+        raise ValueError(f"{folder}: schema_version {manifest.get('schema_version')} is not supported "
+                         f"(this code reads {fmt.SCHEMA_VERSION})")
+    return manifest
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m datasets.manifest",
+                                 description="Merge the part manifests of a converted dataset into index.json.")
+    ap.add_argument("folder", help="shards/<dataset>")
+    args = ap.parse_args(argv)
+    try:
+        m = merge(args.folder)
+    except ValueError as exc:
+        print(f"error: {exc}")
+        return 1
+    print(f"{args.folder}: index.json with {len(m['scenes'])} scenes, {len(m['shards'])} shards, "
+          f"{len(m['failures'])} failures")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,168 @@
+"""Reading converted datasets: list scenes, iterate a scene, read one frame through the manifest.
+
+    ds = ShardDataset("shards/blendedmvs")
+    for scene in ds.scenes(): print(scene.name, scene.is_metric, scene.frame_count)
+    frame = ds.read_frame("5a2a95f0...", "00000012")   # seeks straight to the frame's bytes
+    for frame in ds.iter_scene("5a2a95f0..."): ...
+
+Only our own decoders run on shard bytes (JPEG/PNG through OpenCV, EXR through OpenEXR, JSON);
+members this code does not know are ignored.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import format as fmt
+from . import io, manifest, tarfiles
+
+
+@dataclass
+class SceneInfo:
+    name: str
+    key: str
+    split: str
+    is_metric: bool
+    has_depth: bool
+    frame_count: int
+    frame_names: list[str]
+
+
+@dataclass
+class FrameData:
+    """One decoded frame. Geometry conventions as in ``datasets.format``."""
+
+    meta: dict
+    image: np.ndarray  # (H, W, 3) uint8 RGB
+    depth: np.ndarray | None  # (H, W) float32 z-depth, 0 = invalid
+    valid: np.ndarray | None  # (H, W) bool
+    masks: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.asarray(self.meta["K"], dtype=np.float64)
+
+    @property
+    def world_from_cam(self) -> np.ndarray:
+        return np.asarray(self.meta["world_from_cam"], dtype=np.float64)
+
+    @property
+    def name(self) -> str:
+        return self.meta["frame"]
+
+
+def split_fields(members: dict[str, bytes], key: str | None = None) -> dict[str, bytes]:
+    """{member name: bytes} of one sample -> {field: bytes} (field = name after the key's dot)."""
+    out = {}
+    for name, data in members.items():
+        base = name.rsplit("/", 1)[-1]
+        k, _, fld = base.partition(".")
+        if key is not None and k != key.rsplit("/", 1)[-1]:
+            raise ValueError(f"member {name!r} does not belong to sample {key!r}")
+        out[fld.lower()] = data
+    return out
+
+
+def decode_fields(fields: dict[str, bytes], *, decode_image: bool = True) -> FrameData:
+    """Decode the fields of one sample; raises ValueError naming the field that is wrong."""
+    if fmt.META_FIELD not in fields:
+        raise ValueError(f"sample has no {fmt.META_FIELD}")
+    try:
+        meta = json.loads(fields[fmt.META_FIELD])
+    except ValueError as exc:
+        raise ValueError(f"{fmt.META_FIELD}: invalid JSON ({exc})") from exc
+    image = None
+    if decode_image:
+        image_field = f"image.{meta.get('image_format', 'jpg')}"
+        if image_field not in fields:
+            raise ValueError(f"sample has no {image_field}")
+        try:
+            image = io.decode_image(fields[image_field])
+        except ValueError as exc:
+            raise ValueError(f"{image_field}: {exc}") from exc
+    depth = valid = None
+    if meta.get("has_depth"):
+        for f in (fmt.DEPTH_FIELD, fmt.VALID_FIELD):
+            if f not in fields:
+                raise ValueError(f"has_depth is true but the sample has no {f}")
+        try:
+            depth = io.decode_exr_depth(fields[fmt.DEPTH_FIELD])
+        except ValueError as exc:
+            raise ValueError(f"{fmt.DEPTH_FIELD}: {exc}") from exc
+        try:
+            valid = io.decode_mask_png(fields[fmt.VALID_FIELD])
+        except ValueError as exc:
+            raise ValueError(f"{fmt.VALID_FIELD}: {exc}") from exc
+    masks = {}
+    for name in meta.get("masks", []):
+        f = fmt.mask_field(name)
+        if f not in fields:
+            raise ValueError(f"meta lists mask {name!r} but the sample has no {f}")
+        try:
+            masks[name] = io.decode_mask_png(fields[f])
+        except ValueError as exc:
+            raise ValueError(f"{f}: {exc}") from exc
+    return FrameData(meta=meta, image=image, depth=depth, valid=valid, masks=masks)
+
+
+class ShardDataset:
+    """Random access to one converted dataset folder (``shards/<dataset>``) through its manifest."""
+
+    def __init__(self, folder: str):
+        self.folder = folder
+        self.manifest = manifest.load(folder)
+        self._frames: dict[str, dict[str, list]] = {}
+
+    @property
+    def dataset(self) -> str:
+        return self.manifest["dataset"]
+
+    @property
+    def is_metric(self) -> bool:
+        return bool(self.manifest["is_metric"])
+
+    def shard_paths(self) -> list[str]:
+        return [os.path.join(self.folder, s["name"]) for s in self.manifest["shards"]]
+
+    def scene_names(self) -> list[str]:
+        return list(self.manifest["scenes"])
+
+    def scene(self, name: str) -> SceneInfo:
+        try:
+            e = self.manifest["scenes"][name]
+        except KeyError:
+            raise KeyError(f"{self.folder}: no scene {name!r}") from None
+        return SceneInfo(name=name, key=e["key"], split=e["split"], is_metric=e["is_metric"],
+                         has_depth=e["has_depth"], frame_count=e["frame_count"],
+                         frame_names=[row[0] for row in e["frames"]])
+
+    def scenes(self) -> list[SceneInfo]:
+        return [self.scene(n) for n in self.scene_names()]
+
+    def _frame_rows(self, scene: str) -> dict[str, list]:
+        if scene not in self._frames:
+            self.scene(scene)  # raises a clear KeyError
+            self._frames[scene] = {row[0]: row for row in self.manifest["scenes"][scene]["frames"]}
+        return self._frames[scene]
+
+    def read_fields(self, scene: str, frame: str) -> dict[str, bytes]:
+        """The raw {field: bytes} of one frame, read with one seek through the manifest offsets."""
+        rows = self._frame_rows(scene)
+        if frame not in rows:
+            raise KeyError(f"{self.folder}: scene {scene!r} has no frame {frame!r}")
+        _, frame_key, shard, offset, length = rows[frame]
+        span = tarfiles.read_span(os.path.join(self.folder, shard), offset, length)
+        key = fmt.sample_key(self.manifest["scenes"][scene]["key"], frame_key)
+        return split_fields(tarfiles.parse_sample(span), key)
+
+    def read_frame(self, scene: str, frame: str, *, decode_image: bool = True) -> FrameData:
+        return decode_fields(self.read_fields(scene, frame), decode_image=decode_image)
+
+    def iter_scene(self, scene: str, *, decode_image: bool = True):
+        """Frames of a scene in stored order."""
+        for name in self._frame_rows(scene):
+            yield self.read_frame(scene, name, decode_image=decode_image)

@@ -1,0 +1,41 @@
+"""The one module through which the project touches ``webdataset`` (pinned 1.0.2).
+
+Keeping every call here means an API change upstream, or a swap to another streaming library,
+touches one file. Samples are decoded by our own ``decode_fields`` only: webdataset's
+``.decode()`` stage (whose handlers include pickle and torch.load) is never called, so raw
+bytes go straight to our JPEG/PNG/EXR/JSON decoders.
+"""
+
+from __future__ import annotations
+
+import webdataset as wds
+
+from .reader import FrameData, decode_fields
+
+warn_and_continue = wds.warn_and_continue
+split_by_node = wds.split_by_node
+split_by_worker = wds.split_by_worker
+base_plus_ext = wds.tariterators.base_plus_ext
+
+
+def raw_samples(urls, *, shardshuffle=False, nodesplitter=None, workersplitter=split_by_worker,
+                handler=wds.reraise_exception, resampled=False, seed=None, **kwargs):
+    """A plain ``webdataset.WebDataset`` over shard files or URLs, yielding raw {field: bytes} dicts."""
+    return wds.WebDataset(urls, shardshuffle=shardshuffle, nodesplitter=nodesplitter,
+                          workersplitter=workersplitter, handler=handler, resampled=resampled,
+                          seed=seed, empty_check=False, **kwargs)
+
+
+def sample_fields(sample: dict) -> dict[str, bytes]:
+    """Drop webdataset's ``__key__``/``__url__`` entries, keeping only the member fields."""
+    return {k: v for k, v in sample.items() if not k.startswith("__")}
+
+
+def decode_sample(sample: dict, *, decode_image: bool = True) -> FrameData:
+    return decode_fields(sample_fields(sample), decode_image=decode_image)
+
+
+def frames(urls, **kwargs):
+    """Iterate decoded ``FrameData`` from shards, in shard order (no shuffling)."""
+    for sample in raw_samples(urls, **kwargs):
+        yield decode_sample(sample)

@@ -1,0 +1,87 @@
+import os
+
+import numpy as np
+import pytest
+
+from converters import driver
+from converters.blendedmvs import BlendedMVSConverter, parse_cam_txt
+from converters.fakes import blendedmvs as fake
+from datasets.reader import ShardDataset
+
+from .harness import ConverterTestCase, convert
+
+
+class TestBlendedMVS(ConverterTestCase):
+    converter_class = BlendedMVSConverter
+
+    def write_fake_raw(self, root):
+        return fake.write(root, n_scenes=3, n_frames=3)
+
+    def test_pfm_rows_flipped(self, converted):
+        # Row 0 of the stored depth is the top of the image: the PFM's last row. An unflipped
+        # reader gives the bottom row here, which the fake makes different (floor vs wall).
+        st = next(iter(converted["truth"].scenes.values()))
+        f = converted["ds"].read_frame(st.name, st.frames[0].name)
+        np.testing.assert_allclose(f.depth[0, 10:], st.frames[0].depth[0, 10:], rtol=1e-6)
+        assert not np.allclose(f.depth[0, 10:], st.frames[0].depth[-1, 10:], rtol=1e-2)
+
+    def test_masked_images_and_pair_file_ignored(self, converted):
+        for scene in converted["ds"].scenes():
+            assert all("masked" not in n and "pair" not in n for n in scene.frame_names)
+
+    def test_jpeg_passed_through_untouched(self, converted):
+        st = next(iter(converted["truth"].scenes.values()))
+        raw = open(os.path.join(converted["raw"], st.name, "blended_images", "00000001.jpg"), "rb").read()
+        fields = converted["ds"].read_fields(st.name, "00000001")
+        assert fields["image.jpg"] == raw
+
+    def test_val_split_rule(self, converted):
+        ds = converted["ds"]
+        assert ds.scene("000000000000000000000014").split == "val"
+        assert ds.scene("5a2a95f032a1c655cfe3de62").split == "train"
+
+
+def test_cam_txt_errors_are_named():
+    with pytest.raises(ValueError, match="extrinsic"):
+        parse_cam_txt("intrinsic\n1 0 0\n0 1 0\n0 0 1\n")
+    with pytest.raises(ValueError, match="4 rows"):
+        parse_cam_txt("extrinsic\n1 0 0\n\nintrinsic\n1 0 0\n0 1 0\n0 0 1\n")
+
+
+def test_missing_depth_file_fails_only_that_scene(tmp_path):
+    truth = fake.write(str(tmp_path / "raw"), n_scenes=2, n_frames=2)
+    victim = sorted(truth.scenes)[0]
+    os.remove(tmp_path / "raw" / victim / "rendered_depth_maps" / "00000001.pfm")
+    s = convert(BlendedMVSConverter, str(tmp_path / "raw"), str(tmp_path / "out"))
+    assert s.failed == 1 and s.failures[0]["scene"] == victim
+    assert s.failures[0]["file"] == f"{victim}/rendered_depth_maps/00000001.pfm"
+    assert "missing" in s.failures[0]["error"]
+
+
+def test_depth_size_mismatch_is_named(tmp_path):
+    truth = fake.write(str(tmp_path / "raw"), n_scenes=2, n_frames=2)
+    victim = sorted(truth.scenes)[1]
+    from datasets import io
+    io.write_pfm(tmp_path / "raw" / victim / "rendered_depth_maps" / "00000000.pfm", np.ones((10, 10), np.float32))
+    s = convert(BlendedMVSConverter, str(tmp_path / "raw"), str(tmp_path / "out"))
+    assert s.failed == 1 and "10x10" in s.failures[0]["error"]
+
+
+def test_nan_depth_fails_scene(tmp_path):
+    truth = fake.write(str(tmp_path / "raw"), n_scenes=2, n_frames=2)
+    victim = sorted(truth.scenes)[0]
+    d = truth.scenes[victim].frames[0].depth.copy()
+    d[5, 5] = np.nan
+    from datasets import io
+    io.write_pfm(tmp_path / "raw" / victim / "rendered_depth_maps" / "00000000.pfm", d)
+    s = convert(BlendedMVSConverter, str(tmp_path / "raw"), str(tmp_path / "out"))
+    assert s.failed == 1 and "non-finite" in s.failures[0]["error"]
+
+
+def test_command_line_exit_codes(tmp_path, capsys):
+    fake.write(str(tmp_path / "raw"), n_scenes=2, n_frames=2)
+    from converters.blendedmvs import main
+    assert main(["--root", str(tmp_path / "raw"), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    assert "2 scenes converted" in capsys.readouterr().out
+    assert main(["--root", str(tmp_path / "nope"), "--out", str(tmp_path / "out")]) == 2
+    assert main(["--root", str(tmp_path / "raw"), "--out", str(tmp_path / "out"), "--scenes", "bogus"]) == 2
