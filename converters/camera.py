@@ -1,0 +1,161 @@
+"""Distorted camera models and undistortion to a pinhole camera, shared by every converter.
+
+A camera model projects camera-frame points (OpenCV axes: x right, y down, z forward) to pixel
+coordinates with the pixel-centre-at-integer convention. Undistortion works backwards from the
+target: every pixel of the new pinhole image casts its ray (``K_new^-1 [u, v, 1]``), the distorted
+model projects that ray into the source image, and the source is sampled there. So the pinhole
+``K_new`` is exact by construction: its principal point is whatever we chose, and a crop only
+shifts it (``datasets.geometry.crop_intrinsics``).
+
+Sampling: images bilinear; depth and masks nearest-neighbour (never mixing valid and invalid
+pixels or averaging across an edge); target pixels whose ray falls outside the source image are
+invalid (depth 0, masks false, image black) and reported by ``valid`` from ``undistortion_maps``.
+
+COLMAP's own pixel convention puts the top-left pixel centre at (0.5, 0.5); models built from
+COLMAP or nerfstudio parameters must be given ``cx - 0.5, cy - 0.5`` (``from_colmap`` does this).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from datasets.geometry import check_shape
+
+
+@dataclass
+class CameraModel:
+    """A distorted camera: ``project`` maps (N, 3) camera points to (N, 2) pixels (centres at integers)."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    def project(self, pts: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def pinhole_K(self) -> np.ndarray:
+        """The pinhole with this model's focal lengths and principal point (a natural target)."""
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+
+
+@dataclass
+class Pinhole(CameraModel):
+    def project(self, pts):
+        pts = check_shape("pts", pts, (None, 3))
+        z = pts[:, 2]
+        return np.stack([self.fx * pts[:, 0] / z + self.cx, self.fy * pts[:, 1] / z + self.cy], -1)
+
+
+@dataclass
+class OpenCV(CameraModel):
+    """OpenCV / COLMAP ``OPENCV`` (k1, k2, p1, p2), ``FULL_OPENCV`` (+ k3..k6) and ``RADIAL`` models."""
+
+    k1: float = 0.0
+    k2: float = 0.0
+    p1: float = 0.0
+    p2: float = 0.0
+    k3: float = 0.0
+    k4: float = 0.0
+    k5: float = 0.0
+    k6: float = 0.0
+
+    def project(self, pts):
+        pts = check_shape("pts", pts, (None, 3))
+        x, y = pts[:, 0] / pts[:, 2], pts[:, 1] / pts[:, 2]
+        r2 = x * x + y * y
+        radial = (1 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3))) / (1 + r2 * (self.k4 + r2 * (self.k5 + r2 * self.k6)))
+        xd = x * radial + 2 * self.p1 * x * y + self.p2 * (r2 + 2 * x * x)
+        yd = y * radial + self.p1 * (r2 + 2 * y * y) + 2 * self.p2 * x * y
+        return np.stack([self.fx * xd + self.cx, self.fy * yd + self.cy], -1)
+
+
+@dataclass
+class OpenCVFisheye(CameraModel):
+    """OpenCV / COLMAP ``OPENCV_FISHEYE`` (Kannala-Brandt, k1..k4 on theta)."""
+
+    k1: float = 0.0
+    k2: float = 0.0
+    k3: float = 0.0
+    k4: float = 0.0
+
+    def project(self, pts):
+        pts = check_shape("pts", pts, (None, 3))
+        r = np.hypot(pts[:, 0], pts[:, 1])
+        theta = np.arctan2(r, pts[:, 2])
+        t2 = theta * theta
+        theta_d = theta * (1 + t2 * (self.k1 + t2 * (self.k2 + t2 * (self.k3 + t2 * self.k4))))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            scale = np.where(r > 1e-12, theta_d / r, 1.0 / np.maximum(pts[:, 2], 1e-12))
+        return np.stack([self.fx * pts[:, 0] * scale + self.cx, self.fy * pts[:, 1] * scale + self.cy], -1)
+
+
+def from_colmap(model_name: str, width: int, height: int, params) -> CameraModel:
+    """A CameraModel from a COLMAP camera (model name and params), shifting cx, cy by -0.5."""
+    p = [float(x) for x in params]
+    if model_name == "SIMPLE_PINHOLE":
+        return Pinhole(width, height, p[0], p[0], p[1] - 0.5, p[2] - 0.5)
+    if model_name == "PINHOLE":
+        return Pinhole(width, height, p[0], p[1], p[2] - 0.5, p[3] - 0.5)
+    if model_name == "SIMPLE_RADIAL":
+        return OpenCV(width, height, p[0], p[0], p[1] - 0.5, p[2] - 0.5, k1=p[3])
+    if model_name == "RADIAL":
+        return OpenCV(width, height, p[0], p[0], p[1] - 0.5, p[2] - 0.5, k1=p[3], k2=p[4])
+    if model_name == "OPENCV":
+        return OpenCV(width, height, p[0], p[1], p[2] - 0.5, p[3] - 0.5, *p[4:8])
+    if model_name == "FULL_OPENCV":
+        return OpenCV(width, height, p[0], p[1], p[2] - 0.5, p[3] - 0.5, *p[4:12])
+    if model_name == "OPENCV_FISHEYE":
+        return OpenCVFisheye(width, height, p[0], p[1], p[2] - 0.5, p[3] - 0.5, *p[4:8])
+    raise ValueError(f"camera model {model_name!r} is not supported")
+
+
+@dataclass
+class UndistortionMaps:
+    """Where each target pixel samples the source: float32 maps (H, W) and the in-image mask."""
+
+    map_x: np.ndarray
+    map_y: np.ndarray
+    valid: np.ndarray
+    K: np.ndarray
+    width: int
+    height: int
+
+
+def undistortion_maps(model: CameraModel, K_new: np.ndarray, width: int, height: int) -> UndistortionMaps:
+    """Maps from a pinhole target (K_new, width x height) into the distorted source ``model``."""
+    K_new = check_shape("K_new", K_new, (3, 3))
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    rays = np.stack([(u - K_new[0, 2]) / K_new[0, 0], (v - K_new[1, 2]) / K_new[1, 1], np.ones_like(u)], -1)
+    src = model.project(rays.reshape(-1, 3)).reshape(height, width, 2)
+    mx, my = src[..., 0], src[..., 1]
+    valid = np.isfinite(mx) & np.isfinite(my) & (mx >= -0.5) & (mx <= model.width - 0.5) & \
+        (my >= -0.5) & (my <= model.height - 0.5)
+    mx = np.where(valid, mx, -1e4).astype(np.float32)
+    my = np.where(valid, my, -1e4).astype(np.float32)
+    return UndistortionMaps(mx, my, valid, K_new.astype(np.float64), width, height)
+
+
+def remap_image(image: np.ndarray, maps: UndistortionMaps) -> np.ndarray:
+    """Bilinear resampling of an image (H, W[, C]) through the maps; outside pixels are 0."""
+    return cv2.remap(image, maps.map_x, maps.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def remap_nearest(array: np.ndarray, maps: UndistortionMaps, fill=0) -> np.ndarray:
+    """Nearest-neighbour resampling (depth, masks, ids): each target takes the source pixel under its ray."""
+    cols = np.clip(np.rint(maps.map_x), 0, array.shape[1] - 1).astype(np.int64)
+    rows = np.clip(np.rint(maps.map_y), 0, array.shape[0] - 1).astype(np.int64)
+    out = array[rows, cols]
+    out[~maps.valid] = fill
+    return out
+
+
+def source_pixels(maps: UndistortionMaps) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) int arrays of the source pixel nearest each target pixel's ray (for custom sampling)."""
+    return (np.clip(np.rint(maps.map_y), 0, 10**9).astype(np.int64),
+            np.clip(np.rint(maps.map_x), 0, 10**9).astype(np.int64))
