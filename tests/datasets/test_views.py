@@ -1,0 +1,41 @@
+import numpy as np
+import pytest
+import torch
+
+from datasets import views
+
+
+def _view(h=6, w=8, frame="f0", depth=True):
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    d = rng.uniform(1, 2, (h, w)).astype(np.float32) if depth else None
+    return views.make_view(rgb=rgb, depth_z=d, valid=None, non_ambiguous=None, K=np.eye(3),
+                           world_from_cam=np.eye(4), is_metric=True, is_synthetic=False,
+                           dataset="ds", scene="s", frame=frame), rgb
+
+
+def test_collate_shapes_and_types():
+    items = [[_view(frame=f"{b}{v}", depth=(v == 0))[0] for v in range(3)] for b in range(2)]
+    batch = views.collate_views(items)
+    assert len(batch) == 3
+    b0 = batch[0]
+    assert b0["img"].shape == (2, 3, 6, 8) and b0["img"].dtype == torch.float32
+    assert b0["depth_z"].shape == (2, 6, 8) and b0["depth_z"].dtype == torch.float32
+    assert b0["valid_mask"].dtype == torch.bool and b0["non_ambiguous_mask"].all()
+    assert b0["K"].shape == (2, 3, 3) and b0["world_from_cam"].shape == (2, 4, 4)
+    assert b0["true_shape"].dtype == torch.int64 and b0["true_shape"].tolist() == [[6, 8], [6, 8]]
+    assert b0["is_metric"].dtype == torch.bool and b0["has_depth"].tolist() == [True, True]
+    assert batch[1]["has_depth"].tolist() == [False, False] and not batch[1]["valid_mask"].any()
+    assert batch[2]["frame"] == ["02", "12"]
+    assert set(b0) == set(views.VIEW_KEYS)
+
+
+def test_normalisation_round_trip():
+    view, rgb = _view()
+    np.testing.assert_array_equal(views.denormalise_image(view["img"]), rgb)
+    assert abs(float(views.normalise_image(np.full((1, 1, 3), 124, np.uint8))[0, 0, 0])) < 0.01
+
+
+def test_mismatched_view_counts_rejected():
+    with pytest.raises(ValueError, match="view counts"):
+        views.collate_views([[_view()[0]], [_view()[0], _view()[0]]])
