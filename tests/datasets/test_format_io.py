@@ -1,0 +1,105 @@
+"""Key hygiene, codecs and geometry helpers of the shard format."""
+
+import numpy as np
+import pytest
+
+from datasets import format as fmt
+from datasets import geometry, io
+from datasets.wds import base_plus_ext
+
+
+@pytest.mark.parametrize("name", ["scene_0001", "5a2a95f032a1c655cfe3de62", "abc-def"])
+def test_safe_names_are_kept(name):
+    assert fmt.safe_key(name) == name
+
+
+@pytest.mark.parametrize("name", ["geoeven_4_2019-03-17T16_16_24.807705", "DSC01234.JPG", "a/b", "a__b", "_x", "é"])
+def test_unsafe_names_map_to_legal_distinct_keys(name):
+    key = fmt.safe_key(name)
+    assert key != name and "." not in key and "/" not in key and "__" not in key
+    k, field = base_plus_ext(f"{fmt.sample_key(key, key)}.meta.json")
+    assert field == "meta.json" and k == fmt.sample_key(key, key)
+
+
+def test_similar_unsafe_names_do_not_collide():
+    assert fmt.safe_key("a.b") != fmt.safe_key("a-b") != fmt.safe_key("a b")
+    assert fmt.safe_key("a.b") != fmt.safe_key("a,b")
+
+
+def test_exr_roundtrip_is_exact_float32_and_keeps_large_values():
+    d = np.random.default_rng(0).uniform(0, 1e6, (17, 23)).astype(np.float32)
+    d[0, 0] = 0
+    d[1, 1] = 70000.0  # above the half-float range: must survive
+    back = io.decode_exr_depth(io.encode_exr_depth(d))
+    assert back.dtype == np.float32 and np.array_equal(back, d)
+
+
+def test_exr_readable_by_channel_name_and_errors_are_clear():
+    b = io.encode_exr_depth(np.ones((4, 5), np.float32))
+    with pytest.raises(ValueError, match="no channel"):
+        io.decode_exr(b, "R")
+    with pytest.raises(ValueError, match="unreadable EXR"):
+        io.decode_exr(b[: len(b) // 2])
+
+
+def test_pfm_bottom_up_rows_against_opencv(tmp_path):
+    import cv2
+    d = np.arange(12, dtype=np.float32).reshape(3, 4)
+    io.write_pfm(tmp_path / "x.pfm", d)
+    assert np.array_equal(io.read_pfm(tmp_path / "x.pfm"), d)
+    assert np.array_equal(cv2.imread(str(tmp_path / "x.pfm"), cv2.IMREAD_UNCHANGED), d)
+    raw = (tmp_path / "x.pfm").read_bytes()
+    with pytest.raises(ValueError, match="truncated"):
+        io.read_pfm(raw[:-8])
+    with pytest.raises(ValueError, match="not a PFM"):
+        io.read_pfm(b"P6\n1 1\n255\n\0\0\0")
+
+
+def test_masks_and_images_roundtrip():
+    m = np.random.default_rng(1).random((9, 7)) > 0.5
+    assert np.array_equal(io.decode_mask_png(io.encode_mask_png(m)), m)
+    rgb = np.random.default_rng(2).integers(0, 255, (8, 6, 3), dtype=np.uint8)
+    assert np.array_equal(io.decode_image(io.encode_image(rgb, "png")), rgb)
+    rgba = np.dstack([rgb, np.full((8, 6), 255, np.uint8)])
+    import cv2
+    ok, png = cv2.imencode(".png", rgba[:, :, [2, 1, 0, 3]])
+    assert np.array_equal(io.decode_image(png.tobytes()), rgb)
+
+
+def test_invert_and_project_roundtrip():
+    rng = np.random.default_rng(3)
+    R = geometry.rotation_from_axis_angle(rng.normal(size=3))
+    T = geometry.make_rigid(R, rng.normal(size=3))
+    assert np.allclose(geometry.invert_rigid(T) @ T, np.eye(4))
+    K = np.array([[50.0, 0, 31.5], [0, 55.0, 23.5], [0, 0, 1]])
+    depth = rng.uniform(1, 5, (48, 64))
+    P = geometry.backproject(depth, K, T)
+    uv, z = geometry.project(P, K, T)
+    u, v = geometry.pixel_grid(64, 48)
+    assert np.allclose(uv[..., 0], u) and np.allclose(uv[..., 1], v) and np.allclose(z, depth)
+
+
+def test_quaternion_orders_are_explicit():
+    R = geometry.rotation_from_axis_angle([0.3, -0.2, 0.9])
+    q = geometry.quat_wxyz_from_rotation(R)
+    assert q[0] >= 0
+    assert np.allclose(geometry.rotation_from_quat_wxyz(q), R)
+    assert np.allclose(geometry.rotation_from_quat_xyzw(np.r_[q[1:], q[0]]), R)
+
+
+def test_scale_intrinsics_keeps_pixel_edges_fixed():
+    K = np.array([[100.0, 0, 63.5], [0, 100.0, 47.5], [0, 0, 1]])  # centred on a 128x96 image
+    K2 = geometry.scale_intrinsics(K, 0.5, 0.5)
+    assert np.allclose(K2, [[50, 0, 31.5], [0, 50, 23.5], [0, 0, 1]])  # still centred on 64x48
+
+
+def test_ray_depth_to_z():
+    K = np.array([[10.0, 0, 2], [0, 10.0, 2], [0, 0, 1]])
+    ray = np.full((5, 5), 2.0)
+    z = geometry.z_from_ray_depth(ray, K)
+    assert np.isclose(z[2, 2], 2.0) and np.isclose(z[0, 0], 2.0 / np.sqrt(1 + 0.04 + 0.04))
+
+
+def test_check_shape_names_the_argument():
+    with pytest.raises(ValueError, match="K must have shape"):
+        geometry.backproject(np.ones((2, 2)), np.eye(4))
