@@ -1,0 +1,14 @@
+"""Deterministic train/val splits for datasets that ship none (map-anything draws a random 5 %).
+
+A scene's split depends only on its name, so it never changes between runs, parts or machines.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+
+def hashed_split(scene_name: str, val_percent: int = 5) -> str:
+    """``"val"`` for about ``val_percent`` % of scene names (by SHA-1 of the name), else ``"train"``."""
+    bucket = int(hashlib.sha1(scene_name.encode("utf-8")).hexdigest()[:8], 16) % 100
+    return "val" if bucket < val_percent else "train"
