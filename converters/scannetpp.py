@@ -1,0 +1,289 @@
+"""ScanNet++ v2, DSLR images -> shards. Metric (laser-scan mesh, poses registered to it, metres).
+
+Native layout (the official download tool's output; ``--root`` is the release folder)::
+
+    <root>/data/<scene>/dslr/resized_images/DSC00001.JPG       fisheye JPEG (1752x1168)
+    <root>/data/<scene>/dslr/resized_anon_masks/DSC00001.png   8-bit grey, 255 = keep, 0 = anonymised
+    <root>/data/<scene>/dslr/nerfstudio/transforms.json        camera_model OPENCV_FISHEYE, fl_x fl_y cx cy
+                                                               k1..k4 w h, "frames" + "test_frames": file_path,
+                                                               mask_path, transform_matrix (4x4), is_bad
+    <root>/data/<scene>/dslr/colmap/{cameras,images,points3D}.txt   the same cameras, COLMAP text (not read)
+    <root>/data/<scene>/scans/mesh_aligned_0.05.ply            laser-scan mesh, metres, COLMAP/mesh world
+    <root>/metadata/...                                        semantic class lists (not needed)
+    <root>/splits/nvs_sem_train.txt, nvs_sem_val.txt, nvs_test.txt, sem_test.txt   scene ids, one a line
+
+Conventions applied:
+
+- Poses: ``transform_matrix`` is camera-to-world with OpenGL camera axes (x right, y up, z back)
+  in the *nerfstudio world*, which is the COLMAP/mesh world with world x and y swapped and z
+  negated (nerfstudio's ``colmap_to_json``). The output world is the mesh world, so
+  ``world_from_cam = P @ transform_matrix @ D`` with ``D = diag(1, -1, -1, 1)`` (OpenGL -> OpenCV
+  camera axes) and ``P = [[0,1,0,0],[1,0,0,0],[0,0,-1,0],[0,0,0,1]]`` (nerfstudio world -> mesh
+  world; P is its own inverse, det +1). These give the same cameras as ``colmap/images.txt``.
+- Intrinsics: nerfstudio, like COLMAP, puts the top-left pixel centre at (0.5, 0.5): cx, cy - 0.5.
+- Undistortion (``pinhole_for``): the fisheye becomes a pinhole of the same size and the same
+  principal point, with the focal lengths scaled by the smallest factor (widest view) for which
+  every output pixel's bilinear footprint lies inside the fisheye image: no black borders, no
+  crop, so the principal point is exactly the fisheye's. Images bilinear; the anonymisation mask
+  nearest-neighbour (a pixel is anonymised or not, never a blend).
+- Depth: not in the release; rendered from ``mesh_aligned_0.05.ply`` for every frame with the
+  undistorted K and the mesh-world pose (``converters.raycast``, embree on the CPU): z-depth in
+  metres, 0 where the ray misses the mesh.
+- Frames: ``frames`` + ``test_frames`` sorted by file name; scenes listed in ``splits/nvs_test.txt``
+  use ``frames`` only (their test images are withheld from the release). Frames flagged ``is_bad``
+  are kept (``extra.is_bad``) unless ``--skip-bad-frames``. ``mask_anon`` is True where the
+  release anonymised the pixel (mask value < 128).
+- Split: ``train`` (nvs_sem_train), ``val`` (nvs_sem_val), ``test`` (nvs_test or sem_test),
+  ``unlisted`` for a scene in no list.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from datasets import io
+from datasets.format import Frame, SceneRef
+
+from . import driver
+from .base import ConversionError, Converter, ConverterConfig
+from .camera import CameraModel, UndistortionMaps, from_colmap, remap_image, remap_nearest, undistortion_maps
+from .raycast import MeshRaycaster
+
+# OpenGL camera axes (x right, y up, z back) -> OpenCV (x right, y down, z forward), right-multiplied.
+OPENGL_TO_OPENCV_AXES = np.diag([1.0, -1.0, -1.0, 1.0])
+# mesh_world_from_nerfstudio_world: swap world x and y, negate z (its own inverse).
+MESH_FROM_NERFSTUDIO_WORLD = np.array([[0.0, 1, 0, 0], [1, 0, 0, 0], [0, 0, -1, 0], [0, 0, 0, 1]])
+
+MESH_FILE = "mesh_aligned_0.05.ply"
+# Split files in <root>/splits and the split each gives, first match wins.
+SPLIT_FILES = (("nvs_test.txt", "test"), ("sem_test.txt", "test"), ("nvs_sem_val.txt", "val"),
+               ("nvs_sem_train.txt", "train"))
+# transforms.json camera keys -> the COLMAP parameter order of each model (from_colmap's input).
+CAMERA_PARAMS = {
+    "OPENCV_FISHEYE": ("fl_x", "fl_y", "cx", "cy", "k1", "k2", "k3", "k4"),
+    "OPENCV": ("fl_x", "fl_y", "cx", "cy", "k1", "k2", "p1", "p2"),
+    "PINHOLE": ("fl_x", "fl_y", "cx", "cy"),
+}
+CAMERA_KEYS = {"camera_model", "w", "h", "fl_x", "fl_y", "cx", "cy", "k1", "k2", "k3", "k4", "p1", "p2"}
+
+
+@dataclass
+class ScanNetPPConfig(ConverterConfig):
+    skip_bad_frames: bool = False
+    """Leave out frames that transforms.json flags is_bad (default: keep them, with extra.is_bad)."""
+    include_test_frames: bool = True
+    """Also convert transforms.json's test_frames (the NVS hold-out) of scenes that release them."""
+
+
+def world_from_cam_opencv(transform_matrix_ns: np.ndarray) -> np.ndarray:
+    """Mesh-world camera-to-world, OpenCV axes, from a nerfstudio ``transform_matrix``.
+
+    Args:
+        transform_matrix_ns: (4, 4) camera-to-world, OpenGL camera axes, nerfstudio world, metres.
+    Returns:
+        (4, 4) ``P @ T @ D``: camera-to-world, OpenCV axes, COLMAP/mesh world, metres.
+    """
+    T = np.asarray(transform_matrix_ns, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise ValueError(f"transform_matrix must be a finite 4x4 matrix, got shape {T.shape}")
+    return MESH_FROM_NERFSTUDIO_WORLD @ T @ OPENGL_TO_OPENCV_AXES
+
+
+def camera_from_transforms(cam: dict) -> CameraModel:
+    """The distorted camera of a transforms.json (scene keys, overridden by any per-frame keys).
+
+    nerfstudio's cx, cy use COLMAP's pixel-centre-at-0.5 convention; ``from_colmap`` shifts them.
+    """
+    model = cam.get("camera_model", "OPENCV_FISHEYE")
+    if model not in CAMERA_PARAMS:
+        raise ValueError(f"camera_model {model!r} is not supported (expected OPENCV_FISHEYE)")
+    missing = [k for k in ("w", "h", "fl_x", "fl_y", "cx", "cy") if k not in cam]
+    if missing:
+        raise ValueError(f"camera keys {missing} missing (distortion terms default to 0)")
+    params = [float(cam.get(k, 0.0)) for k in CAMERA_PARAMS[model]]
+    return from_colmap(model, int(cam["w"]), int(cam["h"]), params)
+
+
+def pinhole_for(model: CameraModel, iterations: int = 60) -> np.ndarray:
+    """(3, 3) pinhole K for undistorting ``model`` to the same size and principal point.
+
+    The focal lengths are the model's scaled by the smallest factor s for which every border pixel
+    of the pinhole image samples the source inside [0, W-1] x [0, H-1] (so bilinear sampling never
+    reads outside the image). The distortion is radially monotonic, so the border binds; the caller
+    still checks every pixel through ``UndistortionMaps.valid``.
+    """
+    w, h = model.width, model.height
+    u = np.r_[np.arange(w), np.arange(w), np.zeros(h), np.full(h, w - 1.0)]
+    v = np.r_[np.zeros(w), np.full(w, h - 1.0), np.arange(h), np.arange(h)]
+
+    def fits(s: float) -> bool:
+        rays = np.stack([(u - model.cx) / (s * model.fx), (v - model.cy) / (s * model.fy), np.ones_like(u)], -1)
+        src = model.project(rays)
+        return bool(np.isfinite(src).all() and (src[:, 0] >= 0).all() and (src[:, 0] <= w - 1).all()
+                    and (src[:, 1] >= 0).all() and (src[:, 1] <= h - 1).all())
+
+    lo, hi = 1e-3, 1.0
+    while not fits(hi):
+        lo, hi = hi, hi * 2
+        if hi > 1e3:
+            raise ValueError("no pinhole focal length keeps the undistorted image inside the source")
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if fits(mid) else (mid, hi)
+    return np.array([[hi * model.fx, 0, model.cx], [0, hi * model.fy, model.cy], [0, 0, 1.0]])
+
+
+def read_split_lists(root: str) -> dict[str, str]:
+    """Scene id -> split from ``<root>/splits/*.txt`` (see SPLIT_FILES; first match wins)."""
+    split_of: dict[str, str] = {}
+    for file_name, split in reversed(SPLIT_FILES):
+        path = os.path.join(root, "splits", file_name)
+        if os.path.exists(path):
+            with open(path) as f:
+                split_of.update({line.strip(): split for line in f if line.strip()})
+    return split_of
+
+
+@dataclass
+class _Undistorter:
+    model: CameraModel
+    maps: UndistortionMaps
+    focal_scale: float
+    """pinhole focal length / fisheye focal length."""
+
+
+@dataclass
+class _SceneContext:
+    dslr: str
+    """data/<scene>/dslr, relative to the root."""
+    json_path: str
+    mesh_path: str
+    raycaster: MeshRaycaster
+    camera: dict
+    """the scene-level camera keys of transforms.json."""
+    undistorters: dict = field(default_factory=dict)
+
+
+class ScanNetPPConverter(Converter):
+    """ScanNet++ v2 DSLR: undistorted fisheye images, mesh-rendered metric depth, mesh-world poses."""
+
+    name = "scannetpp"
+    license = "ScanNet++ Terms of Use (non-commercial research, per-recipient agreement)"
+    is_metric = True
+    is_synthetic = False
+    version = "1"
+    config_class = ScanNetPPConfig
+
+    def list_scenes(self) -> list[SceneRef]:
+        data = self.path("data")
+        if not os.path.isdir(data) or not os.path.isdir(self.path("splits")):
+            raise ConversionError(None, f"{self.root!r} must be the ScanNet++ release folder "
+                                        "(with data/ and splits/)")
+        split_of = read_split_lists(self.root)
+        nvs_test = set()
+        nvs_path = self.path("splits", "nvs_test.txt")
+        if os.path.exists(nvs_path):
+            with open(nvs_path) as f:
+                nvs_test = {line.strip() for line in f if line.strip()}
+        return [SceneRef(s, split_of.get(s, "unlisted"), {"nvs_test": s in nvs_test})
+                for s in sorted(os.listdir(data)) if os.path.isdir(os.path.join(data, s))]
+
+    def frame_entries(self, scene: SceneRef, transforms: dict, json_rel: str) -> list[tuple[dict, bool]]:
+        """(frame dict, is a test frame) for the frames to convert, sorted by file name."""
+        for key in ("frames", "test_frames"):
+            if not isinstance(transforms.get(key), list):
+                raise ConversionError(json_rel, f"'{key}' must be a list")
+        entries = [(f, False) for f in transforms["frames"]]
+        if self.config.include_test_frames and not scene.data.get("nvs_test"):
+            entries += [(f, True) for f in transforms["test_frames"]]
+        if self.config.skip_bad_frames:
+            entries = [(f, t) for f, t in entries if not f.get("is_bad", False)]
+        names = [f.get("file_path") for f, _ in entries]
+        if not all(isinstance(n, str) and n for n in names):
+            raise ConversionError(json_rel, "a frame has no file_path")
+        if len(set(names)) != len(names):
+            raise ConversionError(json_rel, "a file_path appears twice in frames/test_frames")
+        return sorted(entries, key=lambda e: e[0]["file_path"])
+
+    def read_scene(self, scene: SceneRef):
+        dslr = os.path.join("data", scene.name, "dslr")
+        json_path = self.path(dslr, "nerfstudio", "transforms.json")
+        mesh_path = self.path("data", scene.name, "scans", MESH_FILE)
+        with self.reading(json_path):
+            with open(json_path) as f:
+                transforms = json.load(f)
+        entries = self.frame_entries(scene, transforms, self.rel(json_path))
+        with self.reading(mesh_path):
+            raycaster = MeshRaycaster.from_file(mesh_path)
+        ctx = _SceneContext(dslr, json_path, mesh_path, raycaster,
+                            {k: v for k, v in transforms.items() if k in CAMERA_KEYS})
+        for entry, is_test_frame in entries:
+            yield self.read_frame(ctx, entry, is_test_frame)
+
+    def undistorter(self, ctx: "_SceneContext", camera: dict) -> "_Undistorter":
+        """Maps and focal scale for one camera (cached: a scene usually shares one)."""
+        key = json.dumps(camera, sort_keys=True)
+        if key not in ctx.undistorters:
+            with self.reading(ctx.json_path):
+                model = camera_from_transforms(camera)
+                K = pinhole_for(model)
+            ctx.undistorters[key] = _Undistorter(model, undistortion_maps(model, K, model.width, model.height),
+                                                 K[0, 0] / model.fx)
+        return ctx.undistorters[key]
+
+    def read_frame(self, ctx: "_SceneContext", entry: dict, is_test_frame: bool) -> Frame:
+        dslr, json_path, mesh_path = ctx.dslr, ctx.json_path, ctx.mesh_path
+        file_name = entry["file_path"]
+        name = os.path.splitext(os.path.basename(file_name))[0]
+        camera = {**ctx.camera, **{k: v for k, v in entry.items() if k in CAMERA_KEYS}}
+        und = self.undistorter(ctx, camera)
+        model, maps, focal_scale = und.model, und.maps, und.focal_scale
+        with self.reading(json_path):
+            world_from_cam = world_from_cam_opencv(entry.get("transform_matrix"))
+        img_path = self.path(dslr, "resized_images", file_name)
+        with self.reading(img_path):
+            rgb = io.decode_image(img_path)
+        if rgb.shape[:2] != (model.height, model.width):
+            raise ConversionError(self.rel(img_path), f"image is {rgb.shape[1]}x{rgb.shape[0]} but "
+                                                      f"transforms.json says {model.width}x{model.height}")
+        masks, sources = {}, [self.rel(img_path)]
+        if entry.get("mask_path") and os.path.isdir(self.path(dslr, "resized_anon_masks")):
+            mask_path = self.path(dslr, "resized_anon_masks", entry["mask_path"])
+            with self.reading(mask_path):
+                keep = cv2.imread(mask_path, cv2.IMREAD_GRAYSCALE)
+                if keep is None:
+                    raise ValueError("unreadable PNG")
+                if keep.shape != rgb.shape[:2]:
+                    raise ValueError(f"mask is {keep.shape[1]}x{keep.shape[0]}, image {rgb.shape[1]}x{rgb.shape[0]}")
+            masks["anon"] = remap_nearest(keep < 128, maps, fill=False)
+            sources.append(self.rel(mask_path))
+        depth = ctx.raycaster.z_depth(maps.K, world_from_cam, maps.width, maps.height)
+        depth[~maps.valid] = 0
+        return Frame(
+            name=name, image=remap_image(rgb, maps), world_from_cam=world_from_cam, K=maps.K,
+            depth=depth, valid=depth > 0, masks=masks,
+            source_files=sources + [self.rel(json_path), self.rel(mesh_path)],
+            transforms=[
+                {"op": "axes", "from": "opengl", "file": "nerfstudio/transforms.json transform_matrix"},
+                {"op": "world", "from": "nerfstudio", "to": "mesh (COLMAP)",
+                 "mesh_from_nerfstudio": MESH_FROM_NERFSTUDIO_WORLD.tolist()},
+                {"op": "principal_point", "shift": -0.5, "why": "nerfstudio/COLMAP pixel centres at 0.5"},
+                {"op": "undistort", "model": camera.get("camera_model", "OPENCV_FISHEYE"),
+                 "focal_scale": focal_scale, "image": "bilinear", "masks": "nearest"},
+                {"op": "render_depth", "mesh": f"scans/{MESH_FILE}", "kind": "z", "engine": "embree (float32)"},
+            ],
+            extra={"is_bad": bool(entry.get("is_bad", False)), "test_frame": is_test_frame},
+        )
+
+
+def main(argv=None) -> int:
+    return driver.main(ScanNetPPConverter, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
