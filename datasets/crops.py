@@ -1,0 +1,86 @@
+"""Output resolutions and the crop+resize of one view with exact intrinsics.
+
+**Resolutions.** ``aspect_resolutions`` lists (W, H) with the longer side ``max_side`` and the
+shorter one a multiple of ``multiple`` for each aspect ratio W/H in [``min_aspect``, ``max_aspect``]
+(default 518, 1/2 .. 3, multiples of 14: the MapAnything ``518_many_ar`` set).
+
+**Crop and resize** (``crop_resize``): the image is resized by one factor ``s`` so that it *covers*
+the target (``s = max(W_t / W, H_t / H)``, widened by an optional random zoom), then cropped to the
+target, centred (or at a random offset when ``jitter`` is set). The resized size is rounded to
+integers, so the actual factors are ``sx = W' / W`` and ``sy = H' / H`` and those, not ``s``, go into
+the intrinsics. With pixel centres at integers (``datasets.views``):
+``f -> f * s``, ``c -> (c + 0.5) * s - 0.5``, then ``c -> c - crop offset``.
+The image is area-averaged when shrinking and bilinear when enlarging; depth and masks take the
+source pixel under each output centre (nearest), so valid and invalid depth never mix.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geometry import check_shape, crop_intrinsics, scale_intrinsics
+from .resize import nearest_resize, resize_image
+
+
+def aspect_resolutions(max_side: int = 518, min_aspect: float = 0.5, max_aspect: float = 3.0,
+                       multiple: int = 14) -> list[tuple[int, int]]:
+    """Every (W, H) with longer side ``max_side``, shorter side a multiple of ``multiple``, W/H in range."""
+    if max_side % multiple:
+        raise ValueError(f"max_side {max_side} is not a multiple of {multiple}")
+    out = []
+    for short in range(multiple, max_side + 1, multiple):
+        for wh in ((max_side, short), (short, max_side)):
+            if min_aspect - 1e-9 <= wh[0] / wh[1] <= max_aspect + 1e-9 and wh not in out:
+                out.append(wh)
+    return sorted(out, key=lambda wh: wh[0] / wh[1])
+
+
+@dataclass
+class CropPlan:
+    """How one image of ``src`` (W, H) becomes ``target`` (W, H): resize to ``resized``, crop at ``offset``."""
+
+    src: tuple[int, int]
+    resized: tuple[int, int]
+    offset: tuple[int, int]  # (left, top) in the resized image
+    target: tuple[int, int]
+
+    def intrinsics(self, K: np.ndarray) -> np.ndarray:
+        K = check_shape("K", K, (3, 3))
+        K = scale_intrinsics(K, self.resized[0] / self.src[0], self.resized[1] / self.src[1])
+        return crop_intrinsics(K, *self.offset)
+
+
+def plan_crop(src: tuple[int, int], target: tuple[int, int], rng: np.random.Generator | None = None, *,
+              max_zoom: float = 0.0, jitter: bool = False) -> CropPlan:
+    """Plan a cover-resize and crop of ``src`` to ``target`` (both (W, H)).
+
+    ``max_zoom`` enlarges the resize by a random factor in [1, 1 + max_zoom] (a mild random zoom);
+    ``jitter`` draws the crop offset uniformly instead of centring it. Both need ``rng``.
+    """
+    (w, h), (tw, th) = src, target
+    s = max(tw / w, th / h)
+    if max_zoom > 0:
+        s *= 1 + rng.uniform(0, max_zoom)
+    rw, rh = max(tw, round(w * s)), max(th, round(h * s))
+    if jitter:
+        left, top = int(rng.integers(0, rw - tw + 1)), int(rng.integers(0, rh - th + 1))
+    else:
+        left, top = (rw - tw) // 2, (rh - th) // 2
+    return CropPlan(src=(w, h), resized=(rw, rh), offset=(left, top), target=(tw, th))
+
+
+def _crop(array: np.ndarray, plan: CropPlan) -> np.ndarray:
+    (left, top), (tw, th) = plan.offset, plan.target
+    return array[top:top + th, left:left + tw]
+
+
+def apply_image(rgb: np.ndarray, plan: CropPlan) -> np.ndarray:
+    """(H, W, 3) uint8 -> (H_t, W_t, 3) uint8."""
+    return np.ascontiguousarray(_crop(resize_image(rgb, *plan.resized), plan))
+
+
+def apply_nearest(array: np.ndarray, plan: CropPlan) -> np.ndarray:
+    """(H, W) depth or mask -> (H_t, W_t), nearest neighbour: no value is ever interpolated."""
+    return np.ascontiguousarray(_crop(nearest_resize(array, *plan.resized), plan))

@@ -1,0 +1,256 @@
+"""The random-access multi-view dataset: mixture -> scene -> connected view set -> cropped views.
+
+    entries = mixture.parse("1000 @ blendedmvs + 500 @ mpsd")
+    ds = MultiViewDataset([(e.folder("shards"), e.count) for e in entries], LoaderConfig())
+    sampler = DynamicBatchSampler(len(ds), ds.config, images_per_batch=48, rank=r, world_size=w)
+    loader = DataLoader(ds, batch_sampler=sampler, collate_fn=collate_views, num_workers=8)
+    for epoch in ...: sampler.set_epoch(epoch); for views in loader: ...   # the epoch rides in the index
+
+Each item reads only its chosen frames through the manifest offsets (``ShardDataset.read_frame``).
+
+**Epoch layout.** Dataset d contributes exactly ``count_d`` items per epoch (its virtual length):
+item i of d visits scene ``order_d[i mod n_d]`` where ``order_d`` is a permutation of d's scenes
+seeded by (seed, epoch, d); a scene visited twice gets different views because every item draws
+from its own generator seeded by (seed, epoch, index). So a (seed, epoch, index) triple always
+gives the same sample, whichever worker or rank computes it.
+
+**View sets** come from ``datasets.walk`` (covisibility random walk, or temporal neighbours where
+the scene has no covisibility, logged once per dataset). When a scene cannot give ``k`` distinct
+connected views, another scene of the same dataset is drawn (``stats["scene_retries"]`` counts it);
+never duplicates.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from . import covis, walk
+from .augment import Photometric
+from .crops import aspect_resolutions, apply_image, apply_nearest, plan_crop
+from .reader import FrameData, ShardDataset
+from .views import make_view
+
+log = logging.getLogger(__name__)
+
+NONAMBIGUOUS_MASK = "nonambiguous"
+
+
+@dataclass
+class LoaderConfig:
+    num_views: tuple[int, int] = (2, 4)
+    """Inclusive range of views per sample (equal ends: a fixed count); drawn per batch."""
+    resolutions: list[tuple[int, int]] = field(default_factory=aspect_resolutions)
+    """Output (W, H) choices, one drawn per batch (default: 518 px, aspect 1:2 to 3:1, multiples of 14)."""
+    min_overlap: float = 0.25
+    """Normalised covisibility above which two frames are neighbours (``datasets.walk``)."""
+    max_overlap: float | None = None
+    """Optional upper bound: pairs above it are near duplicates and not neighbours."""
+    weighted: bool = False
+    """Pick the next frame with probability proportional to its overlap instead of uniformly."""
+    max_restarts: int = 4
+    """Walk restarts from a new component before the scene counts as unable to give k views."""
+    max_scene_retries: int = 20
+    """Other scenes tried for one item before giving up with an error."""
+    temporal_max_stride: int = 3
+    """Fallback without covisibility: frames every 1..this-many in capture order."""
+    max_zoom: float = 16 / 518
+    """Random extra zoom in [0, max_zoom] before the crop (the recipe's aug_crop of 16 px at 518)."""
+    jitter_crop: bool = False
+    """Crop at a random offset instead of the centre."""
+    augment: Photometric | None = field(default_factory=Photometric)
+    """Per-view photometric augmentation; None for evaluation."""
+    split: str | None = "train"
+    """Only scenes of this split (None: all)."""
+    seed: int = 0
+
+
+class SceneSource:
+    """One converted dataset: its scenes and how to pick connected frames in each."""
+
+    def __init__(self, folder: str, config: LoaderConfig):
+        self.shards = ShardDataset(folder)
+        self.config = config
+        self.scenes = [s for s in self.shards.scenes() if config.split is None or s.split == config.split]
+        if not self.scenes:
+            raise ValueError(f"{folder}: no scenes in split {config.split!r}")
+        self._scores: dict[str, tuple[list[str], np.ndarray] | None] = {}
+        self.fallback_scenes: set[str] = set()
+
+    @property
+    def name(self) -> str:
+        return self.shards.dataset
+
+    def scores(self, scene: str) -> tuple[list[str], np.ndarray] | None:
+        """(frame names, normalised overlap) of a scene, or None where it has no covisibility."""
+        if scene not in self._scores:
+            self._scores[scene] = self._load_scores(scene)
+        return self._scores[scene]
+
+    def _load_scores(self, scene: str):
+        try:
+            c = covis.read_scene(self.shards.folder, scene, self.shards.manifest)
+        except FileNotFoundError as exc:
+            return self._fallback(scene, str(exc))
+        if not c.available:
+            return self._fallback(scene, c.reason or c.status)
+        known = set(self.shards.scene(scene).frame_names)
+        keep = [i for i, n in enumerate(c.frame_names) if n in known]
+        S = walk.overlap_scores(c.matrix)[np.ix_(keep, keep)]
+        return [c.frame_names[i] for i in keep], S
+
+    def _fallback(self, scene: str, reason: str):
+        if not self.fallback_scenes:
+            log.warning("%s: scene %s has no covisibility (%s); scenes without it use temporal neighbours "
+                        "(every 1..%d frames in capture order)", self.name, scene, reason,
+                        self.config.temporal_max_stride)
+        self.fallback_scenes.add(scene)
+        return None
+
+    def choose_frames(self, scene: str, k: int, rng: np.random.Generator) -> list[str] | None:
+        """``k`` distinct connected frame names of ``scene``, or None when it cannot give them."""
+        cfg = self.config
+        scored = self.scores(scene)
+        if scored is None:
+            names = self.shards.scene(scene).frame_names
+            idx = walk.temporal_window(len(names), k, rng, max_stride=cfg.temporal_max_stride)
+        else:
+            names, S = scored
+            idx = walk.random_walk(S, k, rng, min_overlap=cfg.min_overlap, max_overlap=cfg.max_overlap,
+                                   weighted=cfg.weighted, max_restarts=cfg.max_restarts)
+        return None if idx is None else [names[i] for i in idx]
+
+
+def build_views(frames: list[FrameData], target: tuple[int, int], rng: np.random.Generator,
+                config: LoaderConfig) -> list[dict]:
+    """Crop, resize and augment decoded frames into view dicts (``datasets.views``) of size ``target`` (W, H)."""
+    out = []
+    for fr in frames:
+        h, w = fr.image.shape[:2]
+        plan = plan_crop((w, h), target, rng, max_zoom=config.max_zoom, jitter=config.jitter_crop)
+        rgb = apply_image(fr.image, plan)
+        if config.augment is not None:
+            rgb = config.augment(rgb, rng)
+        depth = valid = None
+        if fr.depth is not None:
+            depth = apply_nearest(fr.depth, plan)
+            valid = apply_nearest(fr.valid, plan) & (depth > 0)
+        nonamb = fr.masks.get(NONAMBIGUOUS_MASK)
+        m = fr.meta
+        out.append(make_view(rgb=rgb, depth_z=depth, valid=valid,
+                             non_ambiguous=None if nonamb is None else apply_nearest(nonamb, plan),
+                             K=plan.intrinsics(fr.K), world_from_cam=fr.world_from_cam,
+                             is_metric=m["is_metric"], is_synthetic=m["is_synthetic"],
+                             dataset=m["dataset"], scene=m["scene"], frame=m["frame"]))
+    return out
+
+
+class MultiViewDataset(torch.utils.data.Dataset):
+    """Map-style dataset over a mixture of (folder, virtual length); items are lists of view dicts.
+
+    An index is an int (then the view count and resolution are drawn from the item's generator and
+    the epoch is ``set_epoch``'s) or an ``(index, resolution index, view count, epoch)`` tuple from
+    ``DynamicBatchSampler``; carrying the epoch in the index keeps persistent workers in step.
+    """
+
+    def __init__(self, parts: list[tuple[str, int]], config: LoaderConfig | None = None):
+        self.config = config or LoaderConfig()
+        lo, hi = self.config.num_views
+        if not 1 <= lo <= hi:
+            raise ValueError(f"num_views must be 1 <= low <= high, got {self.config.num_views}")
+        self.sources = [SceneSource(folder, self.config) for folder, _ in parts]
+        self.counts = [int(c) for _, c in parts]
+        self.offsets = np.cumsum([0] + self.counts)
+        self.epoch = 0
+        self.stats: Counter = Counter()
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def locate(self, index: int, epoch: int) -> tuple[int, int]:
+        """Global index -> (dataset part, scene index in that part) in ``epoch``."""
+        if not 0 <= index < len(self):
+            raise IndexError(index)
+        d = int(np.searchsorted(self.offsets, index, side="right") - 1)
+        src = self.sources[d]
+        order = np.random.default_rng([self.config.seed, epoch, d, 777]).permutation(len(src.scenes))
+        return d, int(order[(index - self.offsets[d]) % len(order)])
+
+    def __getitem__(self, index) -> list[dict]:
+        cfg = self.config
+        if np.isscalar(index):
+            index, epoch = int(index), self.epoch
+            rng = np.random.default_rng([cfg.seed, epoch, index])
+            res_index = int(rng.integers(len(cfg.resolutions)))
+            k = int(rng.integers(cfg.num_views[0], cfg.num_views[1] + 1))
+        else:
+            index, res_index, k, epoch = (int(x) for x in index)
+            rng = np.random.default_rng([cfg.seed, epoch, index])
+        d, scene_index = self.locate(index, epoch)
+        src = self.sources[d]
+        for attempt in range(cfg.max_scene_retries + 1):
+            scene = src.scenes[scene_index].name
+            names = src.choose_frames(scene, k, rng)
+            if names is not None:
+                frames = [src.shards.read_frame(scene, n) for n in names]
+                return build_views(frames, cfg.resolutions[res_index], rng, cfg)
+            self.stats["scene_retries"] += 1
+            log.debug("%s: scene %s cannot give %d distinct connected views; drawing another scene "
+                      "(%d retries so far)", src.name, scene, k, self.stats["scene_retries"])
+            scene_index = int(rng.integers(len(src.scenes)))
+        raise RuntimeError(f"{src.name}: no scene gave {k} distinct connected views in "
+                           f"{cfg.max_scene_retries + 1} tries (lower num_views or min_overlap)")
+
+
+class DynamicBatchSampler(torch.utils.data.Sampler):
+    """Batches of ``(index, resolution index, view count, epoch)`` sharing one resolution and view count.
+
+    Per batch a resolution and a view count are drawn uniformly; the batch holds
+    ``max(1, images_per_batch // views)`` items, so images per batch stay near the budget. The
+    epoch's batch sequence depends only on (seed, epoch); batch b goes to rank ``b % world_size`` and
+    the tail is cut so every rank gets the same number of batches (no DDP hang). ``start_step``
+    resumes an epoch part-way: the first ``start_step`` batches of this rank are skipped.
+    """
+
+    def __init__(self, dataset_len: int, config: LoaderConfig, images_per_batch: int, *,
+                 rank: int = 0, world_size: int = 1, seed: int | None = None, start_step: int = 0):
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} outside world size {world_size}")
+        self.n = dataset_len
+        self.n_res = len(config.resolutions)
+        self.views = config.num_views
+        self.budget = images_per_batch
+        self.rank, self.world = rank, world_size
+        self.seed = config.seed if seed is None else seed
+        self.epoch = 0
+        self.start_step = start_step
+
+    def set_epoch(self, epoch: int, start_step: int = 0) -> None:
+        self.epoch, self.start_step = int(epoch), int(start_step)
+
+    def _plan(self) -> list[list[tuple[int, int, int, int]]]:
+        rng = np.random.default_rng([self.seed, self.epoch, 4242])
+        perm = rng.permutation(self.n)
+        batches, pos = [], 0
+        while True:
+            res, k = int(rng.integers(self.n_res)), int(rng.integers(self.views[0], self.views[1] + 1))
+            size = max(1, self.budget // k)
+            if pos + size > self.n:
+                break
+            batches.append([(int(i), res, k, self.epoch) for i in perm[pos:pos + size]])
+            pos += size
+        per_rank = len(batches) // self.world
+        return batches[self.rank:per_rank * self.world:self.world]
+
+    def __iter__(self):
+        yield from self._plan()[self.start_step:]
+
+    def __len__(self) -> int:
+        return max(0, len(self._plan()) - self.start_step)
