@@ -1,0 +1,224 @@
+"""TartanAirV2 wide-baseline pairs (TAv2-WB, the UFM version) -> shards. Metric, synthetic.
+
+Read straight from the distribution (HF dataset ``infinity1096/TA-WB-MapAnything``, the folder
+``tav2_wb_h5/``) through h5py; no intermediate extracted tree::
+
+    <root>/<split>/*.h5                      split = train | val | test; HDF5 shards with rows of
+                                             img0, img1 (H, W, 3) uint8 RGB and depth0, depth1 (H, W)
+                                             float z-depth in metres (sky is far away, not 0)
+    <root>/<split>/*.json                    index maps {"<pair>": ["<h5 name>", <row>]} (or
+                                             {"file_name", "file_index"}); JSONs holding the key
+                                             "forward_match_errors" are not index maps
+    <root>/<split>_camera_data/cam1_extrinsics.npz   "arr_0" (N, 4, 4) OpenCV camera-to-world of view 0
+    <root>/<split>_camera_data/cam2_extrinsics.npz   same for view 1
+    <root>/<split>_camera_data/cam{1,2}_intrinsics.npz  "arr_0" (N, 3, 3) pinhole K per pair
+    <root>/<split>_camera_data/metadata.json  pandas DataFrame, orient="split"; row i = pair i, columns
+                                             img1_env / img2_env = environment + condition
+                                             (e.g. "OldBrickHouseNight")
+
+Conventions applied: a scene is one geometric environment: the condition words (Autumn, Spring,
+SummerNight, Winter, WinterNight, Day, Night, Fall, Summer) are removed from each view's env
+string, so the views of one environment from every split and every condition form one scene. Pair
+indices restart at 0 in every split, so a frame is named ``<split>_<pair:08d>_<view>``. Poses are
+used as they are (already OpenCV camera-to-world, metres). Sky: depth at or beyond the
+environment's cut-off (35 m OldBrickHouse, 80 m Prison and OldTown, 120 m ShoreCaves, 200 m
+otherwise) is set invalid and recorded as ``masks["sky"]``. Images are raw pixels in the HDF5, so
+they are encoded (lossless PNG by default). Scene split: MapAnything's environment split (below);
+the HF split of each frame is kept in ``extra.hf_split``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+from dataclasses import dataclass
+
+import h5py
+import numpy as np
+
+from datasets.format import Frame, SceneRef
+
+from . import driver
+from .base import ConversionError, Converter, ConverterConfig
+
+SPLITS = ("train", "val", "test")
+CONDITION_TERMS = ("Autumn", "Spring", "SummerNight", "Winter", "WinterNight", "Day", "Night", "Fall", "Summer")
+_CONDITIONS = re.compile("|".join(CONDITION_TERMS))
+SKY_CUTOFF_M = {"OldBrickHouse": 35.0, "Prison": 80.0, "OldTown": 80.0, "ShoreCaves": 120.0}
+DEFAULT_SKY_CUTOFF_M = 200.0
+# MapAnything's environment-level split (TartanAirV2Splits); every other environment is train.
+VAL_ENVS = {"EndofTheWorld", "HongKong", "WesternDesertTown"}
+TEST_ENVS = {"DesertGasStation", "OldScandinavia", "PolarSciFi", "Sewerage", "Supermarket"}
+CAMERA_FILES = ("cam1_extrinsics.npz", "cam2_extrinsics.npz", "cam1_intrinsics.npz", "cam2_intrinsics.npz")
+
+
+@dataclass
+class TartanAirWBConfig(ConverterConfig):
+    image_format: str = "png"
+    """How the HDF5 pixels are encoded: "png" (lossless) or "jpg" (at --jpeg-quality)."""
+
+
+def geometric_env(env_with_condition: str) -> str:
+    """'SeasonalForestWinterNight' -> 'SeasonalForest': the environment without its condition."""
+    return _CONDITIONS.sub("", env_with_condition)
+
+
+def sky_cutoff_m(env: str) -> float:
+    """Depth (metres) at or beyond which a pixel of this geometric environment is sky."""
+    return SKY_CUTOFF_M.get(env, DEFAULT_SKY_CUTOFF_M)
+
+
+def scene_split(env: str) -> str:
+    return "val" if env in VAL_ENVS else "test" if env in TEST_ENVS else "train"
+
+
+class TartanAirWBConverter(Converter):
+    """TartanAirV2 wide-baseline (UFM) pairs: 49 synthetic environments, metric, with sky masks."""
+
+    name = "tartanair_wb"
+    license = "CC BY 4.0"
+    is_metric = True
+    is_synthetic = True
+    version = "1"
+    config_class = TartanAirWBConfig
+
+    # ------------------------------------------------------------ discovery
+    def read_index_maps(self, split: str) -> dict[int, tuple[str, int, str]]:
+        """pair -> (h5 file relative to root, row, index JSON relative to root) for one split."""
+        index: dict[int, tuple[str, int, str]] = {}
+        split_dir = self.path(split)
+        for name in sorted(os.listdir(split_dir)):
+            if not name.endswith(".json"):
+                continue
+            path = os.path.join(split_dir, name)
+            with self.reading(path):
+                with open(path) as f:
+                    doc = json.load(f)
+                if not isinstance(doc, dict) or "forward_match_errors" in doc:
+                    continue
+                for key, value in doc.items():
+                    if isinstance(value, dict):
+                        value = [value["file_name"], value["file_index"]]
+                    file_name, row = value
+                    pair = int(key)
+                    entry = (os.path.join(split, file_name), int(row), self.rel(path))
+                    if index.get(pair, entry)[:2] != entry[:2]:
+                        raise ValueError(f"pair {pair} is mapped to {index[pair][:2]} in {index[pair][2]} "
+                                         f"and to {entry[:2]} here")
+                    index[pair] = entry
+        if not index:
+            raise ConversionError(split, "no index map JSON in this split folder")
+        return index
+
+    def read_metadata(self, split: str) -> list[tuple[str, str]]:
+        """(img1_env, img2_env) of every pair of a split, by pair index (row position)."""
+        path = self.path(f"{split}_camera_data", "metadata.json")
+        with self.reading(path):
+            with open(path) as f:
+                doc = json.load(f)
+            columns = doc["columns"]
+            c1, c2 = columns.index("img1_env"), columns.index("img2_env")
+            return [(str(row[c1]), str(row[c2])) for row in doc["data"]]
+
+    def list_scenes(self) -> list[SceneRef]:
+        frames: dict[str, list] = {}
+        for split in SPLITS:
+            has_data, has_cams = os.path.isdir(self.path(split)), os.path.isdir(self.path(f"{split}_camera_data"))
+            if not (has_data or has_cams):
+                continue
+            if not (has_data and has_cams):
+                missing = split if not has_data else f"{split}_camera_data"
+                raise ConversionError(missing, f"split {split!r} needs both {split}/ and {split}_camera_data/")
+            index, metadata = self.read_index_maps(split), self.read_metadata(split)
+            meta_rel = os.path.join(f"{split}_camera_data", "metadata.json")
+            unindexed = len(set(range(len(metadata))) - set(index))
+            if unindexed:
+                print(f"{self.name}: {split}: {unindexed} pairs of {meta_rel} are in no index map; "
+                      f"they have no images and are not converted")
+            for pair in sorted(index):
+                h5_file, row, index_file = index[pair]
+                if not 0 <= pair < len(metadata):
+                    raise ConversionError(meta_rel, f"pair {pair} (from {index_file}) has no row; "
+                                                    f"the file describes {len(metadata)} pairs")
+                for view, env_with_condition in enumerate(metadata[pair]):
+                    env = geometric_env(env_with_condition)
+                    frames.setdefault(env, []).append(
+                        [split, pair, view, h5_file, row, index_file, env_with_condition])
+        return [SceneRef(env, scene_split(env), data={"frames": frames[env]}) for env in sorted(frames)]
+
+    # ------------------------------------------------------------ reading
+    def load_cameras(self, split: str) -> dict[str, np.ndarray]:
+        """The four per-pair camera arrays of a split, checked for shape."""
+        out = {}
+        for name in CAMERA_FILES:
+            path = self.path(f"{split}_camera_data", name)
+            with self.reading(path):
+                with np.load(path, allow_pickle=False) as npz:
+                    arr = np.asarray(npz["arr_0"], dtype=np.float64)
+                want = (4, 4) if "extrinsics" in name else (3, 3)
+                if arr.ndim != 3 or arr.shape[1:] != want:
+                    raise ValueError(f"arr_0 must be (N, {want[0]}, {want[1]}), got {arr.shape}")
+            out[name] = arr
+        n = {len(a) for a in out.values()}
+        if len(n) != 1:
+            raise ConversionError(os.path.join(f"{split}_camera_data", CAMERA_FILES[0]),
+                                  f"camera arrays of split {split!r} have different lengths {sorted(n)}")
+        return out
+
+    def read_scene(self, scene: SceneRef):
+        env = scene.name
+        cutoff = sky_cutoff_m(env)
+        cameras: dict[str, dict[str, np.ndarray]] = {}
+        with contextlib.ExitStack() as stack:
+            h5_files: dict[str, h5py.File] = {}
+            for split, pair, view, h5_file, row, index_file, env_with_condition in scene.data["frames"]:
+                if split not in cameras:
+                    cameras[split] = self.load_cameras(split)
+                cams = cameras[split]
+                ext_name, int_name = f"cam{view + 1}_extrinsics.npz", f"cam{view + 1}_intrinsics.npz"
+                if pair >= len(cams[ext_name]):
+                    raise ConversionError(os.path.join(f"{split}_camera_data", ext_name),
+                                          f"no row for pair {pair} (the file has {len(cams[ext_name])})")
+                h5_path = self.path(h5_file)
+                with self.reading(h5_path):
+                    if h5_file not in h5_files:
+                        h5_files[h5_file] = stack.enter_context(h5py.File(h5_path, "r"))
+                    h5 = h5_files[h5_file]
+                    image = np.asarray(h5[f"img{view}"][row])
+                    depth = np.asarray(h5[f"depth{view}"][row], dtype=np.float32)
+                    if image.ndim != 3 or image.shape[2] != 3 or depth.shape != image.shape[:2]:
+                        raise ValueError(f"row {row}: img{view} is {image.shape} and depth{view} {depth.shape}; "
+                                         f"need (H, W, 3) and (H, W)")
+                    if image.dtype != np.uint8:
+                        if not (np.issubdtype(image.dtype, np.integer) and image.min() >= 0 and image.max() <= 255):
+                            raise ValueError(f"row {row}: img{view} is {image.dtype}, not 8-bit pixels")
+                        image = image.astype(np.uint8)
+                sky = depth >= cutoff  # inf counts as sky; NaN does not (it is only invalid)
+                valid = np.isfinite(depth) & (depth > 0) & ~sky
+                name = f"{split}_{pair:08d}_{view}"
+                yield Frame(
+                    name=name, image=image, image_format=self.config.image_format,
+                    world_from_cam=cams[ext_name][pair], K=cams[int_name][pair],
+                    depth=np.where(valid, depth, 0).astype(np.float32), valid=valid, masks={"sky": sky},
+                    source_files=[h5_file, index_file, os.path.join(f"{split}_camera_data", ext_name),
+                                  os.path.join(f"{split}_camera_data", int_name),
+                                  os.path.join(f"{split}_camera_data", "metadata.json")],
+                    transforms=[{"op": "copy", "what": "world_from_cam",
+                                 "from": f"{ext_name} (OpenCV camera-to-world, metres)"},
+                                {"op": "sky_cutoff", "min_depth_m": cutoff,
+                                 "why": "depth at or beyond the environment's cut-off is sky: invalid, mask sky"},
+                                {"op": "encode", "what": "image", "format": self.config.image_format,
+                                 "why": "the HDF5 stores raw pixels"}],
+                    extra={"hf_split": split, "pair": pair, "view": view, "condition": env_with_condition,
+                           "h5_row": row},
+                )
+
+
+def main(argv=None) -> int:
+    return driver.main(TartanAirWBConverter, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
