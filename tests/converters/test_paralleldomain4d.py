@@ -1,0 +1,94 @@
+import glob
+import json
+import os
+
+import numpy as np
+import pytest
+
+from converters.fakes import paralleldomain4d as fake
+from converters.paralleldomain4d import WORLD_ROTATION, ParallelDomain4DConverter, pose_matrix, read_depth_npz
+
+from .harness import ConverterTestCase, convert
+
+
+class TestParallelDomain4D(ConverterTestCase):
+    converter_class = ParallelDomain4DConverter
+
+    def write_fake_raw(self, root):
+        return fake.write(root, n_scenes=2, n_frames=3)
+
+    def test_depth_at_or_beyond_500m_is_invalid(self, converted):
+        st = next(iter(converted["truth"].scenes.values()))
+        for ft in st.frames:
+            f = converted["ds"].read_frame(st.name, ft.name)
+            ts, camera = ft.name.split("_", 1)
+            raw = read_depth_npz(os.path.join(converted["raw"], st.name, "depth", camera, f"{ts}.npz"))
+            assert (raw >= 500).sum() >= 13  # the fake's 600 m block, the exact 500 m pixel and the inf
+            assert not f.valid[raw >= 500].any() and (f.depth[raw >= 500] == 0).all()
+            assert f.valid[raw < 500].all()
+            assert f.depth.max() < 500
+
+    def test_world_rotation_is_left_multiplied(self, converted):
+        # The raw pose (sensor-to-world) with the world rotated: camera axes are kept, so the
+        # converted camera's optical axis is WORLD_ROTATION times the raw one, and the centre too.
+        raw_dir = os.path.join(converted["raw"], next(iter(converted["truth"].scenes)))
+        doc = json.load(open(glob.glob(os.path.join(raw_dir, "scene_*.json"))[0]))
+        datum = next(d for d in doc["data"] if "image" in d["datum"])
+        raw = pose_matrix(datum["datum"]["image"]["pose"])
+        name = f"{os.path.basename(datum['datum']['image']['filename'])[:-4]}_{datum['id']['name']}"
+        T = converted["ds"].read_frame(os.path.basename(raw_dir), name).world_from_cam
+        assert not np.allclose(WORLD_ROTATION, np.eye(4)) and not np.allclose(raw[:3, :3], np.eye(3), atol=0.1)
+        np.testing.assert_allclose(T, WORLD_ROTATION @ raw, atol=1e-9)
+        assert not np.allclose(T, raw @ WORLD_ROTATION, atol=1e-3)
+
+    def test_rgba_alpha_dropped(self, converted):
+        st = next(iter(converted["truth"].scenes.values()))
+        f = converted["ds"].read_frame(st.name, st.frames[0].name)
+        assert f.image.shape[2] == 3
+        assert any(t["op"] == "drop_alpha" for t in f.meta["transforms"])
+
+
+class Unpickled:
+    """Unpickling this creates a marker file: proof that a reader unpickled data."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_pickled_npz_member_is_rejected_never_unpickled(tmp_path):
+    truth = fake.write(str(tmp_path / "raw"), n_scenes=2, n_frames=2)
+    victim = sorted(truth.scenes)[1]
+    rel = f"{victim}/depth/camera0/{fake.TIMESTAMPS[0]:018d}.npz"
+    marker = tmp_path / "unpickled"
+    payload = np.empty(1, dtype=object)
+    payload[0] = Unpickled(str(marker))
+    np.savez(tmp_path / "raw" / rel, data=payload)
+    s = convert(ParallelDomain4DConverter, str(tmp_path / "raw"), str(tmp_path / "out"))
+    assert not marker.exists(), "the npz member was unpickled"
+    assert s.failed == 1 and s.failures[0]["file"] == rel
+    assert "allow_pickle" in s.failures[0]["error"]
+
+
+def test_missing_depth_and_missing_intrinsics_are_named(tmp_path):
+    truth = fake.write(str(tmp_path / "raw"), n_scenes=2, n_frames=2)
+    a, b = sorted(truth.scenes)
+    rel = f"{a}/depth/yaw-0/{fake.TIMESTAMPS[1]:018d}.npz"
+    os.remove(tmp_path / "raw" / rel)
+    calib_path = glob.glob(str(tmp_path / "raw" / b / "calibration" / "*.json"))[0]
+    calib = json.load(open(calib_path))
+    calib["names"][1] = "yaw-60"
+    json.dump(calib, open(calib_path, "w"))
+    s = convert(ParallelDomain4DConverter, str(tmp_path / "raw"), str(tmp_path / "out"))
+    by_scene = {f["scene"]: f for f in s.failures}
+    assert by_scene[a]["file"] == rel and "missing" in by_scene[a]["error"]
+    assert by_scene[b]["file"] == os.path.relpath(calib_path, tmp_path / "raw") and "yaw-0" in by_scene[b]["error"]
+
+
+def test_bad_quaternion_is_rejected():
+    with pytest.raises(ValueError, match="norm"):
+        pose_matrix({"translation": {"x": 0, "y": 0, "z": 0}, "rotation": {"qw": 2, "qx": 0, "qy": 0, "qz": 0}})
+    with pytest.raises(ValueError, match="qw"):
+        pose_matrix({"translation": {"x": 0, "y": 0, "z": 0}, "rotation": {"w": 1}})
