@@ -41,6 +41,7 @@ from typing import Iterator
 from tqdm import tqdm
 
 from datasets import format as fmt
+from datasets import io
 from datasets import manifest as mf
 from datasets import tarfiles
 from datasets.encode import FrameError, encode_frame
@@ -67,6 +68,7 @@ class RunOptions:
     max_side: int | None = None
     shard_bytes: int = DEFAULT_SHARD_BYTES
     jpeg_quality: int = 95
+    depth_compression: str = "zip"
     progress: bool = True
 
 
@@ -100,7 +102,8 @@ class Summary:
 
 def _fingerprint(converter: Converter, opts: RunOptions) -> dict:
     return {"schema_version": fmt.SCHEMA_VERSION, "converter_version": converter.version,
-            "max_side": opts.max_side, "jpeg_quality": opts.jpeg_quality, "shard_bytes": opts.shard_bytes}
+            "max_side": opts.max_side, "jpeg_quality": opts.jpeg_quality, "shard_bytes": opts.shard_bytes,
+            "depth_compression": opts.depth_compression}
 
 
 def _staging_paths(staging_dir: str, scene: SceneRef) -> tuple[str, str]:
@@ -116,7 +119,7 @@ def stage_scene(converter: Converter, scene: SceneRef, staging_dir: str, opts: R
     """Convert one scene into a staging tar. Returns {"ok": entry} or {"failed": failure record}."""
     tar_path, json_path = _staging_paths(staging_dir, scene)
     tmp = tar_path + f".tmp-{os.getpid()}"
-    writer = tarfiles.HashingWriter(tmp)
+    writer = tarfiles.HashingWriter(tmp, hashing=False)  # staging: only shards carry a sha256
     rows, frames_with_depth, current = [], 0, None
     try:
         seen = set()
@@ -126,7 +129,8 @@ def stage_scene(converter: Converter, scene: SceneRef, staging_dir: str, opts: R
                 frame = downscale_frame(frame, opts.max_side)
             key, members = encode_frame(frame, dataset=converter.name, scene=scene,
                                         is_metric=converter.is_metric, is_synthetic=converter.is_synthetic,
-                                        converter_version=converter.version, jpeg_quality=opts.jpeg_quality)
+                                        converter_version=converter.version, jpeg_quality=opts.jpeg_quality,
+                                        depth_compression=opts.depth_compression)
             if key in seen:
                 raise FrameError(f"frame {frame.name!r}: duplicate sample key {key!r}")
             seen.add(key)
@@ -492,6 +496,9 @@ def build_parser(converter_cls) -> tuple[argparse.ArgumentParser, list[str]]:
     ap.add_argument("--max-side", type=int, default=None, help="downscale so the longer side is at most this (px)")
     ap.add_argument("--shard-size", type=parse_size, default=DEFAULT_SHARD_BYTES, help="target shard size (default 1GB)")
     ap.add_argument("--jpeg-quality", type=int, default=95, help="quality when an image must be re-encoded")
+    ap.add_argument("--depth-compression", choices=sorted(io.EXR_COMPRESSIONS), default="zip",
+                    help="lossless EXR compression of depth: zip (default; readable by every OpenEXR), "
+                         "zstd (smaller and faster; needs OpenEXR >= 3.5 to read), none")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     return ap, _config_arguments(ap, converter_cls.config_class)
 
@@ -506,6 +513,7 @@ def main(converter_cls, argv=None) -> int:
     scenes = [x for item in args.scenes for x in item.split(",") if x] if args.scenes else None
     opts = RunOptions(out=args.out, scenes=scenes, workers=args.workers, part=args.part[0], of=args.part[1],
                       max_side=args.max_side, shard_bytes=args.shard_size, jpeg_quality=args.jpeg_quality,
+                      depth_compression=args.depth_compression,
                       progress=not args.no_progress)
     try:
         summary = run(converter_cls(config), opts)

@@ -44,7 +44,7 @@ def check_camera(frame: fmt.Frame) -> tuple[np.ndarray, np.ndarray]:
 
 def encode_frame(frame: fmt.Frame, *, dataset: str, scene: fmt.SceneRef, is_metric: bool,
                  is_synthetic: bool, converter_version: str, jpeg_quality: int = 95,
-                 ) -> tuple[str, list[tuple[str, bytes]]]:
+                 depth_compression: str = "zip") -> tuple[str, list[tuple[str, bytes]]]:
     """Encode one frame into (sample key, [(field, bytes), ...]) in tar member order.
 
     The original image bytes are passed through untouched when the converter hands bytes;
@@ -88,7 +88,7 @@ def encode_frame(frame: fmt.Frame, *, dataset: str, scene: fmt.SceneRef, is_metr
             _fail(frame, f"valid mask shape {valid.shape} != depth shape {depth.shape}")
         valid = valid & (depth > 0)
         depth = np.where(valid, depth, 0).astype(np.float32)
-        depth_bytes = io.encode_exr_depth(depth)
+        depth_bytes = io.encode_exr_depth(depth, depth_compression)
         valid_bytes = io.encode_mask_png(valid)
 
     mask_members = []

@@ -14,8 +14,13 @@ import cv2
 import numpy as np
 import OpenEXR
 
-# Depth is stored as 32-bit float EXR, one channel "Z", ZIP compression (lossless).
+# Depth is stored as 32-bit float EXR, one channel "Z", lossless compression (ZIP by default).
 EXR_DEPTH_CHANNEL = "Z"
+EXR_COMPRESSIONS = {
+    "zip": OpenEXR.ZIP_COMPRESSION,    # every OpenEXR reader since 1.x
+    "zstd": OpenEXR.ZSTD_COMPRESSION,  # OpenEXR >= 3.5: about 2x smaller depth, 2x faster
+    "none": OpenEXR.NO_COMPRESSION,
+}
 
 
 def _read(src) -> bytes:
@@ -63,8 +68,8 @@ def write_pfm(path, array: np.ndarray) -> None:
 
 # ---------------------------------------------------------------- EXR
 
-def encode_exr_depth(depth: np.ndarray) -> bytes:
-    """Encode (H, W) depth as a single-channel float32 EXR ("Z", ZIP compression) in memory.
+def encode_exr_depth(depth: np.ndarray, compression: str = "zip") -> bytes:
+    """Encode (H, W) depth as a single-channel float32 EXR ("Z", lossless ``compression``) in memory.
 
     float32 keeps every converter's input exactly (no half-float rounding, no overflow to inf
     above 65504), at the cost of larger files than half precision.
@@ -72,7 +77,9 @@ def encode_exr_depth(depth: np.ndarray) -> bytes:
     depth = np.ascontiguousarray(depth, dtype=np.float32)
     if depth.ndim != 2:
         raise ValueError(f"depth must be (H, W), got {depth.shape}")
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    if compression not in EXR_COMPRESSIONS:
+        raise ValueError(f"unknown EXR compression {compression!r} (one of {sorted(EXR_COMPRESSIONS)})")
+    header = {"compression": EXR_COMPRESSIONS[compression], "type": OpenEXR.scanlineimage}
     buf = io.BytesIO()
     with OpenEXR.File(header, {EXR_DEPTH_CHANNEL: depth}) as f:
         f.write(buf)
@@ -109,7 +116,8 @@ def encode_mask_png(mask: np.ndarray) -> bytes:
     mask = np.asarray(mask)
     if mask.ndim != 2:
         raise ValueError(f"mask must be (H, W), got {mask.shape}")
-    ok, buf = cv2.imencode(".png", (mask.astype(bool) * 255).astype(np.uint8))
+    # Level 1: masks are two-valued and compress well even at the fastest setting.
+    ok, buf = cv2.imencode(".png", (mask.astype(bool) * 255).astype(np.uint8), [cv2.IMWRITE_PNG_COMPRESSION, 1])
     if not ok:
         raise ValueError("PNG encoding failed")
     return buf.tobytes()
@@ -171,9 +179,34 @@ def encode_image(rgb: np.ndarray, fmt: str = "jpg", jpeg_quality: int = 95) -> b
 
 
 def image_size(data: bytes) -> tuple[int, int]:
-    """(width, height) of an encoded JPEG/PNG, decoding it fully (also proves it is readable)."""
-    rgb = decode_image(data)
-    return rgb.shape[1], rgb.shape[0]
+    """(width, height) of an encoded JPEG or PNG from its header, without decoding the pixels.
+
+    Also rejects files that are visibly truncated: a JPEG without an end-of-image marker in its
+    last kilobyte, a PNG without its IEND chunk. (Entropy-coded JPEG data can never contain the
+    marker, so a cut file is caught; trailing metadata after the marker is allowed.)
+    """
+    kind = sniff_image_format(data)
+    if kind == "png":
+        if len(data) < 24 or data[12:16] != b"IHDR":
+            raise ValueError("PNG without an IHDR header")
+        if b"IEND" not in data[-64:]:
+            raise ValueError("PNG truncated (no IEND chunk at the end)")
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    if b"\xff\xd9" not in data[-1024:]:
+        raise ValueError("JPEG truncated (no end-of-image marker)")
+    i = 2
+    while i + 9 < len(data):
+        if data[i] != 0xFF:
+            raise ValueError(f"JPEG header corrupt at byte {i}")
+        marker = data[i + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7 or marker == 0xFF:
+            i += 1 if marker == 0xFF else 2
+            continue
+        length = int.from_bytes(data[i + 2:i + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # start of frame
+            return int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7], "big")
+        i += 2 + length
+    raise ValueError("JPEG has no start-of-frame header")
 
 
 def sniff_image_format(data: bytes) -> str:

@@ -37,26 +37,27 @@ def sample_bytes(key: str, members: list[tuple[str, bytes]]) -> bytes:
 class HashingWriter:
     """Append-only file writer that tracks the position and the sha256 of everything written."""
 
-    def __init__(self, path: str):
+    def __init__(self, path: str, hashing: bool = True):
         self.path = path
         self._f = open(path, "wb")
-        self._sha = hashlib.sha256()
+        self._sha = hashlib.sha256() if hashing else None
         self.size = 0
 
     def write(self, data: bytes) -> int:
         offset = self.size
         self._f.write(data)
-        self._sha.update(data)
+        if self._sha is not None:
+            self._sha.update(data)
         self.size += len(data)
         return offset
 
-    def close(self) -> str:
-        """Terminate the archive, fsync and close; returns the hex sha256 of the whole file."""
+    def close(self) -> str | None:
+        """Terminate the archive, fsync and close; returns the hex sha256 of the whole file (if hashing)."""
         self.write(END_OF_ARCHIVE)
         self._f.flush()
         os.fsync(self._f.fileno())
         self._f.close()
-        return self._sha.hexdigest()
+        return self._sha.hexdigest() if self._sha is not None else None
 
     def abort(self) -> None:
         self._f.close()

@@ -103,3 +103,12 @@ def test_ray_depth_to_z():
 def test_check_shape_names_the_argument():
     with pytest.raises(ValueError, match="K must have shape"):
         geometry.backproject(np.ones((2, 2)), np.eye(4))
+
+
+@pytest.mark.parametrize("fmt_", ["jpg", "png"])
+def test_image_size_from_header_and_truncation(fmt_):
+    rgb = np.random.default_rng(4).integers(0, 255, (37, 53, 3), dtype=np.uint8)
+    data = io.encode_image(rgb, fmt_)
+    assert io.image_size(data) == (53, 37)
+    with pytest.raises(ValueError, match="truncated"):
+        io.image_size(data[: len(data) // 2])
