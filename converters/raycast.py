@@ -16,8 +16,9 @@ output); a ray grazing an edge or an occlusion boundary within ~1e-7 of the mesh
 the neighbouring triangle; rays almost parallel to the hit plane are dropped by trimesh (depth 0).
 Back faces are hit like front faces (a room seen from inside works without flipping normals).
 
-There is no GPU path: embree on the CPU handles the ~2 M rays of a 1752x1168 frame in about a
-second per core, and the converter's workers parallelise over scenes.
+There is no GPU path: embree on one CPU core casts about 1.4 M rays/s into a 330k-triangle mesh
+(measured: 512k rays in 0.38 s), so a 1752x1168 frame takes about 1.5 s; the converter's workers
+parallelise over scenes.
 """
 
 from __future__ import annotations

@@ -22,8 +22,6 @@ def scene_index(name):
 
 class TestScanNetPP(ConverterTestCase):
     converter_class = ScanNetPPConverter
-    # The image is bilinearly resampled from a fisheye JPEG whose texture aliases at 64x48.
-    image_mean_abs = 12.0
 
     def write_fake_raw(self, root):
         return fake.write(root, n_scenes=3, n_frames=3)

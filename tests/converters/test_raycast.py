@@ -1,0 +1,67 @@
+import numpy as np
+import pytest
+import trimesh
+
+from converters.raycast import MeshRaycaster
+from datasets.geometry import make_rigid, rotation_from_axis_angle
+from datasets.synthetic import look_at
+
+K = np.array([[20.0, 0, 15.3], [0, 21.0, 11.6], [0, 0, 1]])
+
+
+def square(z: float, half: float = 1.0, offset=(0.0, 0.0, 0.0)) -> trimesh.Trimesh:
+    """Two triangles: the square |x|, |y| <= half in the plane z (plus offset)."""
+    v = np.array([[-half, -half, z], [half, -half, z], [half, half, z], [-half, half, z]]) + offset
+    return trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3]], process=False)
+
+
+def test_z_depth_of_a_plane_is_constant_and_misses_are_zero():
+    # A camera at the origin looking at +z sees the plane z = 3 as z-depth 3 everywhere it hits
+    # (not the ray length, which grows off-axis); rays past the square's edge miss: 0.
+    depth = MeshRaycaster(square(3.0, half=0.8)).z_depth(K, np.eye(4), 32, 24)
+    assert depth.dtype == np.float32 and depth.shape == (24, 32)
+    hit = depth > 0
+    np.testing.assert_allclose(depth[hit], 3.0, rtol=1e-7)
+    # The square spans |x| <= 0.8 at z = 3: pixels with |u - cx| / fx * 3 > 0.8 miss.
+    u = np.arange(32)
+    inside_cols = np.abs(u - K[0, 2]) / K[0, 0] * 3 < 0.8 - 1e-6
+    np.testing.assert_array_equal(hit[int(K[1, 2]), :], inside_cols)
+    assert not hit[0, 0]
+
+
+def test_posed_camera_far_from_origin_keeps_float64_depth():
+    # Embree picks triangles in float32, but the depth is recomputed in float64 on the triangle's
+    # plane: a scene 1 km from the origin still gives depth to ~1e-7 relative.
+    offset = np.array([1000.0, -700.0, 500.0])
+    R = rotation_from_axis_angle([0.2, 0.5, -0.1])
+    mesh = square(0.0, half=5.0)
+    mesh.apply_transform(make_rigid(R, offset))
+    normal = R[:, 2]
+    centre = offset + 2.5 * normal + R[:, 0] * 0.3
+    T = look_at(centre, offset, down=R[:, 1])
+    depth = MeshRaycaster(mesh).z_depth(K, T, 32, 24)
+    assert (depth > 0).all()
+    # Truth: intersect every pixel ray with the plane analytically.
+    u, v = np.meshgrid(np.arange(32.0), np.arange(24.0))
+    d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    d_world = d_cam @ T[:3, :3].T
+    t = ((offset - centre) @ normal) / (d_world @ normal)
+    np.testing.assert_allclose(depth, t, rtol=2e-7)
+
+
+def test_nearest_surface_wins_and_back_faces_count():
+    near, far = square(2.0, half=0.3), square(5.0, half=6.0)
+    far.invert()  # facing away from the camera: still hit
+    depth = MeshRaycaster(trimesh.util.concatenate([near, far])).z_depth(K, np.eye(4), 32, 24)
+    assert depth[int(K[1, 2]), int(K[0, 2])] == pytest.approx(2.0)
+    assert depth[0, 0] == pytest.approx(5.0)
+
+
+def test_bad_inputs():
+    with pytest.raises(ValueError, match="triangle mesh"):
+        MeshRaycaster(trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), int)))
+    caster = MeshRaycaster(square(1.0))
+    with pytest.raises(ValueError, match="world_from_cam"):
+        caster.z_depth(K, np.eye(3), 4, 3)
+    with pytest.raises(ValueError, match="d_cam"):
+        caster.z_depth_of_rays(np.ones((5, 2)), np.eye(4))
