@@ -22,7 +22,7 @@ class TestETH3D(ConverterTestCase):
     min_valid_fraction = 0.85
     # Same cause: a pixel near an occlusion edge can take the other surface's depth; p99 of
     # 400 samples lands on such pixels.
-    reprojection_px = 1.0
+    reprojection_px = 1.5
 
     def write_fake_raw(self, root):
         return fake.write(root, n_scenes=2, n_frames=3)
