@@ -159,3 +159,18 @@ def test_root_must_be_the_release_folder(tmp_path):
     from converters.scannetpp import main
     assert main(["--root", str(tmp_path / "raw" / "data"), "--out", str(tmp_path / "out")]) == 2
     assert main(["--root", str(tmp_path / "raw"), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+
+
+def test_per_frame_camera_keys_override_the_scene_camera(tmp_path):
+    # transforms.json may carry intrinsics per frame; they win over the scene-level ones.
+    fake.write(str(tmp_path / "raw"), n_scenes=2, n_frames=2, width=32, height=24)
+    path = tmp_path / "raw" / "data" / TRAIN / "dslr" / "nerfstudio" / "transforms.json"
+    js = json.loads(path.read_text())
+    entry = next(f for f in js["frames"] if f["file_path"] == "DSC00015.JPG")
+    entry["cx"] = js["cx"] + 1.0
+    path.write_text(json.dumps(js))
+    convert(ScanNetPPConverter, str(tmp_path / "raw"), str(tmp_path / "out"))
+    ds = ShardDataset(str(tmp_path / "out" / "scannetpp"))
+    a, b = ds.read_frame(TRAIN, "DSC00012"), ds.read_frame(TRAIN, "DSC00015")
+    assert b.K[0, 2] == pytest.approx(a.K[0, 2] + 1.0)
+    assert b.K[1, 2] == a.K[1, 2]
