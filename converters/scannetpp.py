@@ -32,7 +32,8 @@ Conventions applied:
 - Frames: ``frames`` + ``test_frames`` sorted by file name; scenes listed in ``splits/nvs_test.txt``
   use ``frames`` only (their test images are withheld from the release). Frames flagged ``is_bad``
   are kept (``extra.is_bad``) unless ``--skip-bad-frames``. ``mask_anon`` is True where the
-  release anonymised the pixel (mask value < 128).
+  release anonymised the pixel (mask value < 128); it is there when ``resized_anon_masks/`` was
+  downloaded and the frame names a ``mask_path``.
 - Split: ``train`` (nvs_sem_train), ``val`` (nvs_sem_val), ``test`` (nvs_test or sem_test),
   ``unlisted`` for a scene in no list.
 """
