@@ -149,6 +149,9 @@ class SAILVOS3DConverter(Converter):
             K = K_raw.copy()
             K[0, 2] += W / 2 - 0.5
             K[1, 2] += H / 2 - 0.5
+            if not (0 <= K[0, 2] <= W - 1 and 0 <= K[1, 2] <= H - 1):
+                raise ConversionError(self.rel(cam_path), f"principal point ({K[0, 2]:.1f}, {K[1, 2]:.1f}) is outside "
+                                                          f"the {W}x{H} image: K[:2, 2] is not an offset from the centre")
             yield Frame(
                 name=fid, image=rgb, image_format="png",
                 world_from_cam=invert_rigid(gl_cam_from_world) @ OPENCV_FROM_OPENGL, K=K,

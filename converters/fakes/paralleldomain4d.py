@@ -24,10 +24,14 @@ from .truth import FrameTruth, SceneTruth, Truth
 
 # Scene y-down -> z-up, then a yaw and an offset: a generic rigid map into the raw world.
 NATIVE_FROM_SCENE = make_rigid(rotation_from_axis_angle(np.array([0, 0, 0.5]))
-                               @ np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]), [120.0, -45.0, 3.0])
+                               @ np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]]), [120.0, -45.0, 3.0])
 CAMERAS = ("camera0", "yaw-0")
 SKY_DEPTH_M = 600.0
-TIMESTAMPS = [t * 10 + 5 for t in range(50)]
+
+
+def timestamp(t: int) -> str:
+    """The 18-digit file stem of frame t (10 FPS: 5, 15, ..., 495 for the 50 native frames)."""
+    return f"{t * 10 + 5:018d}"
 
 
 def dgp_pose(T: np.ndarray) -> dict:
@@ -57,7 +61,7 @@ def write(root: str, n_scenes: int = 2, n_frames: int = 3, width: int = 64, heig
         calib_key = hashlib.sha1(f"calib{s}".encode()).hexdigest()
         data, frames = [], []
         for t, poses in enumerate(camera_poses(n_frames, s)):
-            ts = f"{TIMESTAMPS[t]:018d}"
+            ts = timestamp(t)
             for camera in CAMERAS:
                 K, T_scene = intrinsics[camera], poses[camera]
                 rgb, depth = geometry.render(K, T_scene, width, height)
@@ -101,4 +105,4 @@ def write(root: str, n_scenes: int = 2, n_frames: int = 3, width: int = 64, heig
         scenes[name] = SceneTruth(name, frames, split=hashed_split(name), world_from_scene=world_from_scene)
     first = next(iter(scenes))
     return Truth(scenes=scenes, geometry=geometry, is_metric=True,
-                 corrupt=(first, f"{first}/depth/yaw-0/{TIMESTAMPS[1]:018d}.npz"))
+                 corrupt=(first, f"{first}/depth/yaw-0/{timestamp(1)}.npz"))

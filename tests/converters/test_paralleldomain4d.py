@@ -61,7 +61,7 @@ class Unpickled:
 def test_pickled_npz_member_is_rejected_never_unpickled(tmp_path):
     truth = fake.write(str(tmp_path / "raw"), n_scenes=2, n_frames=2)
     victim = sorted(truth.scenes)[1]
-    rel = f"{victim}/depth/camera0/{fake.TIMESTAMPS[0]:018d}.npz"
+    rel = f"{victim}/depth/camera0/{fake.timestamp(0)}.npz"
     marker = tmp_path / "unpickled"
     payload = np.empty(1, dtype=object)
     payload[0] = Unpickled(str(marker))
@@ -75,7 +75,7 @@ def test_pickled_npz_member_is_rejected_never_unpickled(tmp_path):
 def test_missing_depth_and_missing_intrinsics_are_named(tmp_path):
     truth = fake.write(str(tmp_path / "raw"), n_scenes=2, n_frames=2)
     a, b = sorted(truth.scenes)
-    rel = f"{a}/depth/yaw-0/{fake.TIMESTAMPS[1]:018d}.npz"
+    rel = f"{a}/depth/yaw-0/{fake.timestamp(1)}.npz"
     os.remove(tmp_path / "raw" / rel)
     calib_path = glob.glob(str(tmp_path / "raw" / b / "calibration" / "*.json"))[0]
     calib = json.load(open(calib_path))

@@ -90,3 +90,16 @@ def test_unpaired_frame_fails_scene(tmp_path):
     s = convert(SAILVOS3DConverter, str(tmp_path / "raw"), str(tmp_path / "out"))
     assert s.failed == 1 and s.failures[0]["file"] == f"{victim}/rage_matrices/000003.npz"
     assert "missing" in s.failures[0]["error"]
+
+
+def test_absolute_principal_point_is_refused(tmp_path):
+    # K[:2, 2] must be an offset from the image centre; an absolute one would put c off the image.
+    truth = fake.write(str(tmp_path / "raw"), n_scenes=2, n_frames=2)
+    victim = sorted(truth.scenes)[0]
+    path = tmp_path / "raw" / victim / "camera" / "000000.yaml"
+    K, Rt4 = parse_camera_yaml(path.read_text())
+    K[0, 2] += 32
+    path.write_text(fake.rows("K", K) + fake.rows("Rt", Rt4[:3]))
+    s = convert(SAILVOS3DConverter, str(tmp_path / "raw"), str(tmp_path / "out"))
+    assert s.failed == 1 and s.failures[0]["file"] == f"{victim}/camera/000000.yaml"
+    assert "outside" in s.failures[0]["error"]
