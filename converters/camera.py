@@ -95,6 +95,56 @@ class OpenCVFisheye(CameraModel):
         return np.stack([self.fx * pts[:, 0] * scale + self.cx, self.fy * pts[:, 1] * scale + self.cy], -1)
 
 
+
+@dataclass
+class Fisheye624(CameraModel):
+    """Project Aria ``FISHEYE624``: Kannala-Brandt radial (k0..k5), tangential (p0, p1), thin prism (s0..s3).
+
+    One focal length (``fx == fy``), pixel centres at integers (projectaria's convention). For a camera
+    point with ``a, b = x / z, y / z``, ``r = |(a, b)|``, ``th = atan(r)``:
+    ``th_d = th (1 + k0 th^2 + ... + k5 th^12)``, ``(xr, yr) = th_d / r (a, b)``, ``rd^2 = xr^2 + yr^2``;
+    ``x_d = xr + (2 xr^2 + rd^2) p0 + 2 xr yr p1 + s0 rd^2 + s1 rd^4``,
+    ``y_d = yr + (2 yr^2 + rd^2) p1 + 2 xr yr p0 + s2 rd^2 + s3 rd^4``; ``u = f x_d + cx``, ``v = f y_d + cy``.
+    Points with ``z <= 0`` project to NaN.
+    """
+
+    k: tuple = (0.0,) * 6
+    p: tuple = (0.0, 0.0)
+    s: tuple = (0.0,) * 4
+
+    @classmethod
+    def from_params(cls, width: int, height: int, params) -> "Fisheye624":
+        """From projectaria's 15 parameters ``[f, cu, cv, k0..k5, p0, p1, s0..s3]``."""
+        q = [float(x) for x in params]
+        if len(q) != 15:
+            raise ValueError(f"FISHEYE624 needs 15 parameters, got {len(q)}")
+        return cls(width, height, q[0], q[0], q[1], q[2], k=tuple(q[3:9]), p=tuple(q[9:11]), s=tuple(q[11:15]))
+
+    def scaled(self, scale: float, width: int, height: int) -> "Fisheye624":
+        """The same lens for images resized by ``scale``: ``f -> s f``, ``c -> s (c + 0.5) - 0.5``."""
+        return Fisheye624(width, height, self.fx * scale, self.fy * scale, (self.cx + 0.5) * scale - 0.5,
+                          (self.cy + 0.5) * scale - 0.5, k=self.k, p=self.p, s=self.s)
+
+    def project(self, pts):
+        pts = check_shape("pts", pts, (None, 3)).astype(np.float64)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            z = np.where(pts[:, 2] > 0, pts[:, 2], np.nan)
+            a, b = pts[:, 0] / z, pts[:, 1] / z
+            r = np.hypot(a, b)
+            th = np.arctan(r)
+            t2 = th * th
+            poly = 0.0
+            for kk in reversed(self.k):
+                poly = (poly + kk) * t2
+            scale = np.where(r > 1e-12, th * (1 + poly) / r, 1.0)
+        xr, yr = a * scale, b * scale
+        rd2 = xr * xr + yr * yr
+        p0, p1 = self.p
+        s0, s1, s2, s3 = self.s
+        xd = xr + (2 * xr * xr + rd2) * p0 + 2 * xr * yr * p1 + s0 * rd2 + s1 * rd2 * rd2
+        yd = yr + (2 * yr * yr + rd2) * p1 + 2 * xr * yr * p0 + s2 * rd2 + s3 * rd2 * rd2
+        return np.stack([self.fx * xd + self.cx, self.fy * yd + self.cy], -1)
+
 def from_colmap(model_name: str, width: int, height: int, params) -> CameraModel:
     """A CameraModel from a COLMAP camera (model name and params), shifting cx, cy by -0.5."""
     p = [float(x) for x in params]

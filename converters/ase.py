@@ -1,0 +1,229 @@
+"""Aria Synthetic Environments (ASE, public v1) -> shards. Metric (synthetic, metres).
+
+Native layout, as distributed (``aria_synthetic_environments_downloader.py``; the train and test
+sets are separate downloads of 10-scene chunk zips, extracted flat)::
+
+    <root>/<sceneID>/rgb/vignette0000000.jpg      RGB fisheye JPEG (704 x 704), 7-digit 0-based index, 10 FPS
+    <root>/<sceneID>/depth/depth0000000.png       uint16 PNG: millimetres of distance ALONG THE RAY of the
+                                                  fisheye pixel (range, not z); 0 and 65535 = no value
+    <root>/<sceneID>/trajectory.csv               header + one row per frame: graph_uid,
+                                                  tracking_timestamp_us, utc_timestamp_ns,
+                                                  t[xyz]_world_device (m), q[xyzw]_world_device, ...
+    <root>/<sceneID>/{instances/, semidense_*.csv.gz, ase_scene_language.txt, ...}   (ignored)
+
+There is no per-scene calibration: every scene uses the one fixed RGB calibration below
+(projectaria ``get_ase_rgb_calibration``), a FISHEYE624 lens, rescaled to the shipped image size
+(``f -> s f``, ``c -> s (c + 0.5) - 0.5``, pixel centres at integers).
+
+Conventions applied:
+- Pose: ``world_from_cam = world_from_device @ device_from_camera``; the trajectory quaternion is
+  (x, y, z, w), scalar last; Aria camera axes are already OpenCV's. Row i of trajectory.csv is
+  frame i (``vignette{i:07d}``): paired by index, never by timestamp.
+- Undistortion to a pinhole with the fisheye's focal (times ``pinhole_focal_scale``) and the
+  principal point at the image centre ((W - 1) / 2, (H - 1) / 2), same size. Image: bilinear.
+- Depth: range in mm -> metres; resampled on the fisheye grid bilinearly at the exact source
+  position of each pinhole pixel's ray, so the range is the range along *that* ray, then
+  ``z = range / |(x, y, 1)|`` for the pinhole ray (x, y, 1). Bilinear interpolation never crosses a
+  depth edge: a pinhole pixel whose 2x2 source neighbourhood has an invalid value or a range
+  spread above ``depth_edge_rel`` is invalid (depth 0), as is one whose ray falls outside the
+  image or beyond the lens's valid radius. On smooth surfaces the error is second order
+  (about 1e-4 relative at the harness's resolution, well below 0.5 px reprojection).
+- Images are not rotated to portrait (map-anything's ``rotate_to_portrait``); the pose stays
+  consistent with the sensor-oriented image.
+"""
+
+from __future__ import annotations
+
+import csv
+import io as pyio
+import os
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+from datasets import io
+from datasets.format import Frame, SceneRef
+from datasets.geometry import make_rigid, rotation_from_quat_wxyz, rotation_from_quat_xyzw
+
+from . import driver
+from .base import ConversionError, Converter, ConverterConfig
+from .camera import Fisheye624, remap_image, undistortion_maps
+
+CALIBRATION_SIZE_PX = 704
+# [f, cu, cv, k0..k5, p0, p1, s0..s3] at 704 x 704 (projectaria AseCalibrationProvider).
+ASE_RGB_FISHEYE624 = [297.6375381033778, 357.6599197217746, 349.1922497127481,
+                      0.3650890375644368, -0.1738082418112771, -0.7534945484033189, 2.434788882752295,
+                      -2.57786220300886, 0.8788483538598834,
+                      0.0008005198595407136, -0.000294237814554143,
+                      0.0, 0.0, 0.0, 0.0]
+# device_from_camera of the RGB camera: quaternion (w, x, y, z) and translation (m).
+DEVICE_FROM_CAMERA = make_rigid(
+    rotation_from_quat_wxyz([0.9441858687689326, 0.32640934382849085, 0.029274992008313648, 0.033361059956531547]),
+    [-0.007530096566173914, -0.010908549841580260, -0.003598063315542823])
+VALID_RADIUS_PX = 1415 / 4  # at 704 px, around the principal point
+INVALID_RANGE_MM = (0, 65535)
+_IMAGE = re.compile(r"^vignette(\d{7})\.jpg$")
+POSE_COLUMNS = ("tx_world_device", "ty_world_device", "tz_world_device",
+                "qx_world_device", "qy_world_device", "qz_world_device", "qw_world_device")
+POSE_POSITIONS = (3, 4, 5, 6, 7, 8, 9)  # the same columns by position, for a file without that header
+
+
+@dataclass
+class ASEConfig(ConverterConfig):
+    split: str = "train"
+    """Split label of every scene under --root (ASE's train and test sets are separate downloads)."""
+    pinhole_focal_scale: float = 1.0
+    """Output pinhole focal length / the fisheye focal length."""
+    depth_edge_rel: float = 0.05
+    """A 2x2 source neighbourhood whose range spread / min range exceeds this is a depth edge (invalid)."""
+
+
+def parse_trajectory(text: str) -> list[tuple[np.ndarray, str]]:
+    """(world_from_device 4x4, timestamp text) per row of trajectory.csv, in file order.
+
+    Quaternions are (x, y, z, w). Columns are found by their MPS names, or by position (3..9)
+    when the header does not name them.
+    """
+    rows = list(csv.reader(pyio.StringIO(text)))
+    if not rows:
+        raise ValueError("empty trajectory")
+    header = [h.strip() for h in rows[0]]
+    if all(c in header for c in POSE_COLUMNS):
+        cols = [header.index(c) for c in POSE_COLUMNS]
+    else:
+        cols = list(POSE_POSITIONS)
+    stamp_col = header.index("tracking_timestamp_us") if "tracking_timestamp_us" in header else 1
+    out = []
+    for n, row in enumerate(rows[1:], start=2):
+        if not row:
+            continue
+        try:
+            v = np.array([float(row[c]) for c in cols])
+        except (IndexError, ValueError):
+            raise ValueError(f"line {n}: expected numbers in columns {cols}, got {row!r}") from None
+        if not np.isfinite(v).all() or abs(np.linalg.norm(v[3:]) - 1) > 1e-3:
+            raise ValueError(f"line {n}: non-finite pose or a quaternion that is not unit length")
+        q = v[3:] / np.linalg.norm(v[3:])
+        out.append((make_rigid(rotation_from_quat_xyzw(q), v[:3]), row[stamp_col] if stamp_col < len(row) else ""))
+    return out
+
+
+def ase_camera(width: int, height: int) -> Fisheye624:
+    """The fixed ASE RGB lens rescaled to a square image of ``width`` pixels."""
+    if width != height:
+        raise ValueError(f"ASE RGB images are square; got {width}x{height}")
+    return Fisheye624.from_params(CALIBRATION_SIZE_PX, CALIBRATION_SIZE_PX, ASE_RGB_FISHEYE624).scaled(
+        width / CALIBRATION_SIZE_PX, width, height)
+
+
+def bilinear_range_to_z(range_m: np.ndarray, source_valid: np.ndarray, map_x: np.ndarray, map_y: np.ndarray,
+                        rays: np.ndarray, edge_rel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sample a range image (H, W) at sub-pixel (map_x, map_y) and turn it into z-depth along ``rays``.
+
+    Args:
+        range_m: source distances along each source pixel's ray, metres. source_valid: (H, W) bool.
+        map_x, map_y: (h, w) source positions of the target pixels (pixel centres at integers).
+        rays: (h, w, 3) target rays with z = 1, in the camera frame the source ranges are measured in.
+        edge_rel: neighbourhoods whose (max - min) / min range exceeds this are not interpolated.
+    Returns:
+        z-depth (h, w) float32 (0 where invalid) and the valid mask.
+    """
+    H, W = range_m.shape
+    x0, y0 = np.floor(map_x).astype(np.int64), np.floor(map_y).astype(np.int64)
+    fx, fy = map_x - x0, map_y - y0
+    inside = (x0 >= 0) & (y0 >= 0) & (x0 + 1 < W) & (y0 + 1 < H)
+    xs, ys = np.clip(x0, 0, W - 2), np.clip(y0, 0, H - 2)
+    corners = [(ys, xs), (ys, xs + 1), (ys + 1, xs), (ys + 1, xs + 1)]
+    r = np.stack([range_m[c] for c in corners])
+    ok = inside & np.stack([source_valid[c] for c in corners]).all(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ok &= (r.max(axis=0) - r.min(axis=0)) <= edge_rel * r.min(axis=0)
+    weights = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])
+    ray_range = (weights * r).sum(axis=0)
+    z = np.where(ok, ray_range / np.linalg.norm(rays, axis=-1), 0).astype(np.float32)
+    return z, ok
+
+
+class ASEConverter(Converter):
+    """Aria Synthetic Environments: 100k synthetic indoor scenes seen by an Aria RGB fisheye, metric."""
+
+    name = "ase"
+    license = "Project Aria Synthetic Environments licence (non-commercial)"
+    is_metric = True
+    is_synthetic = True
+    version = "1"
+    config_class = ASEConfig
+
+    def list_scenes(self) -> list[SceneRef]:
+        return [SceneRef(d, self.config.split) for d in sorted(os.listdir(self.root))
+                if os.path.isdir(self.path(d, "rgb"))]
+
+    def read_scene(self, scene: SceneRef):
+        images = sorted((int(m.group(1)), f) for f in os.listdir(self.path(scene.name, "rgb"))
+                        if (m := _IMAGE.match(f)))
+        if not images:
+            raise ConversionError(os.path.join(scene.name, "rgb"), "no vignette*.jpg images")
+        traj_path = self.path(scene.name, "trajectory.csv")
+        with self.reading(traj_path):
+            with open(traj_path) as f:
+                poses = parse_trajectory(f.read())
+        if images[-1][0] >= len(poses):
+            raise ConversionError(self.rel(traj_path), f"{len(poses)} pose rows but an image has index "
+                                                       f"{images[-1][0]}; rows pair with images by index")
+        geometry = None
+        for index, image_name in images:
+            img_path = self.path(scene.name, "rgb", image_name)
+            depth_path = self.path(scene.name, "depth", f"depth{index:07d}.png")
+            with self.reading(img_path):
+                with open(img_path, "rb") as f:
+                    fisheye = io.decode_image(f.read())
+            with self.reading(depth_path):
+                range_mm = io.read_png_uint16(depth_path)
+            h, w = fisheye.shape[:2]
+            if range_mm.shape != (h, w):
+                raise ConversionError(self.rel(depth_path), f"depth is {range_mm.shape[1]}x{range_mm.shape[0]} "
+                                                            f"but the image is {w}x{h}")
+            if geometry is None or geometry[0] != (w, h):
+                with self.reading(img_path):
+                    geometry = ((w, h), *self.undistortion(w, h))
+            _, maps, rays, in_lens = geometry
+            world_from_device, stamp = poses[index]
+            source_valid = ~np.isin(range_mm, INVALID_RANGE_MM)
+            depth, valid = bilinear_range_to_z(range_mm.astype(np.float64) * 1e-3, source_valid,
+                                               maps.map_x.astype(np.float64), maps.map_y.astype(np.float64),
+                                               rays, self.config.depth_edge_rel)
+            valid &= in_lens
+            yield Frame(
+                name=f"{index:07d}", image=remap_image(fisheye, maps), image_format="jpg",
+                world_from_cam=world_from_device @ DEVICE_FROM_CAMERA, K=maps.K,
+                depth=np.where(valid, depth, 0).astype(np.float32), valid=valid,
+                source_files=[self.rel(p) for p in (img_path, depth_path, traj_path)],
+                transforms=[{"op": "compose", "what": "world_from_device @ device_from_camera",
+                             "why": "trajectory.csv holds device poses, quaternion (x, y, z, w)"},
+                            {"op": "undistort", "model": "FISHEYE624", "image": "bilinear",
+                             "depth": "bilinear on range, not across depth edges"},
+                            {"op": "scale", "what": "depth", "factor": 0.001, "why": "mm to m"},
+                            {"op": "z_from_ray", "what": "depth"}],
+                extra={"trajectory_row": index, "timestamp_us": stamp},
+            )
+
+    def undistortion(self, w: int, h: int):
+        """(maps, target rays (h, w, 3) with z = 1, pixels inside the lens's valid radius)."""
+        lens = ase_camera(w, h)
+        f = lens.fx * self.config.pinhole_focal_scale
+        K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+        maps = undistortion_maps(lens, K, w, h)
+        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        rays = np.stack([(u - K[0, 2]) / f, (v - K[1, 2]) / f, np.ones_like(u)], -1)
+        radius = VALID_RADIUS_PX * w / CALIBRATION_SIZE_PX
+        in_lens = maps.valid & (np.hypot(maps.map_x - lens.cx, maps.map_y - lens.cy) <= radius)
+        return maps, rays, in_lens
+
+
+def main(argv=None) -> int:
+    return driver.main(ASEConverter, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
