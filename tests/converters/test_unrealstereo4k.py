@@ -1,0 +1,76 @@
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+from converters.fakes import unrealstereo4k as fake
+from converters.unrealstereo4k import UnrealStereo4KConverter, depth_from_disparity, parse_camera_txt
+
+from .harness import ConverterTestCase, convert
+
+
+class TestUnrealStereo4K(ConverterTestCase):
+    converter_class = UnrealStereo4KConverter
+
+    def write_fake_raw(self, root):
+        return fake.write(root, n_scenes=2, n_frames=3)
+
+    def test_rgba_input_becomes_exact_rgb(self, converted):
+        # The raw PNGs are RGBA with alpha 200 / 0; the output is the RGB render, exactly (lossless).
+        truth, ds = converted["truth"], converted["ds"]
+        raw = cv2.imread(os.path.join(converted["raw"], "00000", "Image1", "00002.png"), cv2.IMREAD_UNCHANGED)
+        assert raw.shape[2] == 4 and (raw[:, :, 3] != 255).all()
+        for st, ft, f in self._frames(converted):
+            png = ds.read_fields(st.name, ft.name)["image.png"]
+            assert cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED).shape == (ft.height, ft.width, 3)
+            rgb = truth.geometry.render(ft.K, ft.world_from_cam, ft.width, ft.height)[0]
+            np.testing.assert_array_equal(f.image, rgb, err_msg=f"{st.name}/{ft.name}")
+
+    def test_far_sentinel_and_zero_disparity_are_invalid(self, converted):
+        truth = converted["truth"]
+        for st, ft, f in self._frames(converted):
+            miss = truth.geometry.render(ft.K, ft.world_from_cam, ft.width, ft.height)[1] == 0
+            assert miss[:, 0::2].any() and miss[:, 1::2].any()  # disparity 0 and depth 15000 both occur
+            assert not f.valid[miss].any() and (f.depth[miss] == 0).all()
+            assert f.depth[fake.NAN_PIXEL] == 0
+
+    def test_rotations_are_proper_and_the_world_is_flipped(self, converted):
+        for st, ft, f in self._frames(converted):
+            assert np.linalg.det(f.world_from_cam[:3, :3]) == pytest.approx(1.0, abs=1e-9)
+        cam_txt = os.path.join(converted["raw"], "00000", "Extrinsics0", "00000.txt")
+        _, cam_from_world = parse_camera_txt(open(cam_txt).read())
+        assert np.linalg.det(cam_from_world[:3, :3]) == pytest.approx(-1.0, abs=1e-9)
+
+    def test_baseline_from_the_two_camera_files(self, converted):
+        f = converted["ds"].read_frame("00001", "00004_cam1", decode_image=False)
+        assert f.meta["extra"]["baseline"] == pytest.approx(fake.BASELINE, rel=1e-12)
+
+
+def test_depth_limit_is_inclusive():
+    disparity = np.array([[1.0, 1.0001, 0.0, -2.0, np.nan, 0.5]])
+    depth = depth_from_disparity(disparity, baseline=1.0, fx=10000.0, max_depth=10000.0)
+    np.testing.assert_allclose(depth, [[0, 10000 / 1.0001, 0, 0, 0, 0]], rtol=1e-6)
+
+
+def test_improper_rotation_fails_the_scene_by_name(tmp_path):
+    raw = str(tmp_path / "raw")
+    truth = fake.write(raw, n_scenes=2, n_frames=2)
+    ft = truth.scenes["00001"].frames[2]  # 00002_cam0
+    assert ft.name == "00002_cam0"
+    with open(os.path.join(raw, "00001", "Extrinsics0", "00002.txt"), "w") as f:
+        f.write(fake.camera_txt(ft.K, ft.world_from_cam, left_handed=False))  # right-handed: det +1
+    s = convert(UnrealStereo4KConverter, raw, str(tmp_path / "out"))
+    assert s.converted == 1 and s.failed == 1
+    assert s.failures[0]["scene"] == "00001" and s.failures[0]["file"] == "00001/Extrinsics0/00002.txt"
+    assert "det -1.0000" in s.failures[0]["error"]
+
+
+def test_camera_file_with_a_third_line_fails(tmp_path):
+    raw = str(tmp_path / "raw")
+    fake.write(raw, n_scenes=2, n_frames=2)
+    with open(os.path.join(raw, "00000", "Extrinsics1", "00000.txt"), "a") as f:
+        f.write("0 0 0\n")
+    s = convert(UnrealStereo4KConverter, raw, str(tmp_path / "out"))
+    assert s.failed == 1 and s.failures[0]["file"] == "00000/Extrinsics1/00000.txt"
+    assert "3 lines" in s.failures[0]["error"]
