@@ -101,7 +101,9 @@ class Summary:
 # ---------------------------------------------------------------- staging (worker side)
 
 def _fingerprint(converter: Converter, opts: RunOptions) -> dict:
-    return {"schema_version": fmt.SCHEMA_VERSION, "converter_version": converter.version,
+    """Everything that changes the bytes of the output: a change means the part is converted again."""
+    config = {k: v for k, v in dataclasses.asdict(converter.config).items() if k != "root"}
+    return {"schema_version": fmt.SCHEMA_VERSION, "converter_version": converter.version, "config": config,
             "max_side": opts.max_side, "jpeg_quality": opts.jpeg_quality, "shard_bytes": opts.shard_bytes,
             "depth_compression": opts.depth_compression}
 

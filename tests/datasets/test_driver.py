@@ -119,6 +119,8 @@ def test_changed_options_reconvert(raw, tmp_path):
     assert convert(BlendedMVSConverter, root, out).converted == 0
     s = convert(BlendedMVSConverter, root, out, jpeg_quality=80)  # may change bytes: the part is redone
     assert s.converted == 5 and s.skipped == 0
+    s = convert(BlendedMVSConverter, root, out, config={"exclude_scenes": "nothing-matches"})
+    assert s.converted == 5  # a converter option changed: converted again, never mixed with old output
     s = convert(BlendedMVSConverter, root, out, max_side=24)
     assert s.converted == 5
     assert ShardDataset(folder(out)).manifest["options"]["max_side"] == 24
