@@ -67,7 +67,7 @@ def test_reprojection_after_crop_and_resize(data, jitter):
         uv, zb = project(X, Kb, Tb)
         uv_true, _ = project(X_true, Kb, Tb)
         h, w = b["depth_z"].shape
-        inb = (zb > 0) & (uv_true[:, 0] > -0.5) & (uv_true[:, 0] < w - 0.5) & (uv_true[:, 1] > -0.5) & (uv_true[:, 1] < h - 0.5)
+        inb = (zb > 0) & (np.abs(uv_true - [(w - 1) / 2, (h - 1) / 2]) < [w / 2, h / 2]).all(axis=1)
         errors.append(np.linalg.norm(uv - uv_true, axis=1)[inb])
     err = np.concatenate(errors)
     assert err.size > 1000

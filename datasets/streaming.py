@@ -1,0 +1,258 @@
+"""The streaming multi-view loader: shards read front to back from local paths, HTTP(S) or ``pipe:``.
+
+    src = StreamSource.from_folder("shards/blendedmvs", base_url="https://host/blendedmvs/", weight=1000)
+    ds = StreamingMultiView([src], LoaderConfig(), images_per_batch=48, batches_per_epoch=5000,
+                            resampled=True)
+    loader = DataLoader(ds, batch_size=None, num_workers=8)   # items are already collated batches
+    for epoch in ...: ds.set_epoch(epoch); for views in loader: ...
+
+Shards go through ``datasets.wds`` (webdataset with our own decoders only; no ``.decode()`` stage,
+so no pickle; unknown members are ignored by ``decode_fields``). The manifest and covisibility of a
+source are read from a small local ``folder`` (copy ``index.json`` and ``covisibility/`` next to the
+job); without covisibility a scene uses temporal neighbours, as in the random-access loader.
+
+**Which shards a worker reads.** Per epoch the shard list of each source is shuffled by
+(seed, epoch) -- the same order on every rank -- then split: rank r takes every world-th shard from
+r, and worker w of that rank every n_workers-th of those from w. Ranks and workers therefore read
+disjoint shards. With ``resampled`` a worker instead draws shards with replacement, forever, from a
+generator seeded by (seed, epoch, rank, worker): every rank gets an endless stream and
+``batches_per_epoch`` fixes the epoch length (required then), so no rank runs dry and hangs DDP.
+Without resampling and with ``batches_per_epoch`` set, a worker loops over its shards again.
+
+**Scene visits.** Frames of a scene are contiguous in the shards. A worker buffers the raw bytes
+of consecutive frames of one scene, at most ``max_buffered_frames`` (the memory bound per worker and
+source), then draws up to ``sets_per_visit`` view sets from that buffer, decoding only the chosen
+frames, before moving on. A scene longer than the buffer is visited as several windows.
+
+**Batches.** Each batch draws one resolution and one view count k, holds
+``max(1, images_per_batch // k)`` view sets, each from the source drawn by weight, and is
+collated (``datasets.views.collate_views``). Batch j of a worker uses a generator seeded by
+(seed, epoch, rank, worker, j), so the same seed, epoch, rank and worker count give the same
+batches; global batch g comes from worker g mod n_workers (the DataLoader's round-robin).
+``set_epoch(epoch, start_step)`` resumes at a step: batches before it are skipped without decoding
+(the streams are still read to reach the same position).
+
+**Corrupt data** (an unreadable shard, a truncated member, a sample that fails to decode) is skipped
+with a logged warning; ``stats`` counts them per worker.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing
+import os
+from collections import Counter
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+
+from . import format as fmt
+from . import manifest as mf
+from . import walk, wds
+from .multiview import LoaderConfig, SceneSource, build_views
+from .reader import decode_fields
+from .views import collate_views
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class StreamSource:
+    urls: list[str]
+    """Shard URLs or paths (``http://``, ``pipe:...``, local), in manifest order."""
+    folder: str | None = None
+    """Local folder holding the dataset's ``index.json`` and ``covisibility/`` (None: temporal neighbours)."""
+    weight: float = 1.0
+    """Relative frequency of this source's view sets in the mixture."""
+
+    @classmethod
+    def from_folder(cls, folder: str, base_url: str | None = None, weight: float = 1.0) -> "StreamSource":
+        """Shards listed in ``folder``'s manifest, fetched from ``base_url`` (or read from ``folder``)."""
+        names = [s["name"] for s in mf.load(folder)["shards"]]
+        if base_url is None:
+            urls = [os.path.join(folder, n) for n in names]
+        else:
+            urls = [base_url.rstrip("/") + "/" + n for n in names]
+        return cls(urls=urls, folder=folder, weight=weight)
+
+
+def distributed_rank() -> tuple[int, int]:
+    """(rank, world size) from torch.distributed when initialised, else RANK/WORLD_SIZE, else (0, 1)."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+
+
+class _Chunk:
+    """Buffered raw frames of one scene: [(frame name, fields)], in stream order."""
+
+    def __init__(self, scene: str, frames: list[tuple[str, dict]]):
+        self.scene, self.frames, self.visits = scene, frames, 0
+
+
+class StreamingMultiView(torch.utils.data.IterableDataset):
+    def __init__(self, sources: list[StreamSource], config: LoaderConfig | None = None, *,
+                 images_per_batch: int = 48, max_buffered_frames: int = 64, sets_per_visit: int = 4,
+                 resampled: bool = False, batches_per_epoch: int | None = None,
+                 rank: int | None = None, world_size: int | None = None):
+        if resampled and batches_per_epoch is None:
+            raise ValueError("resampled streams are endless: set batches_per_epoch")
+        self.sources = sources
+        self.config = config or LoaderConfig()
+        if max_buffered_frames < self.config.num_views[1]:
+            raise ValueError(f"max_buffered_frames {max_buffered_frames} < the largest view count "
+                             f"{self.config.num_views[1]}")
+        self.images_per_batch = images_per_batch
+        self.max_buffered_frames = max_buffered_frames
+        self.sets_per_visit = sets_per_visit
+        self.resampled = resampled
+        self.batches_per_epoch = batches_per_epoch
+        self.rank, self.world_size = (rank, world_size) if rank is not None else distributed_rank()
+        if not 0 <= self.rank < self.world_size:
+            raise ValueError(f"rank {self.rank} outside world size {self.world_size}")
+        # Shared with worker processes, so set_epoch reaches persistent workers too.
+        self._epoch = multiprocessing.Value("i", 0)
+        self._start_step = multiprocessing.Value("i", 0)
+        self.stats: Counter = Counter()
+
+    def set_epoch(self, epoch: int, start_step: int = 0) -> None:
+        self._epoch.value, self._start_step.value = int(epoch), int(start_step)
+
+    # -- shards -------------------------------------------------------------------------------
+    def worker_shards(self, source_index: int, worker: int, n_workers: int, epoch: int):
+        """The shard URLs worker ``worker`` of this rank reads from a source, in order (endless if resampled)."""
+        urls = self.sources[source_index].urls
+        seed = self.config.seed
+        if self.resampled:
+            rng = np.random.default_rng([seed, epoch, self.rank, worker, source_index])
+            while True:
+                yield urls[int(rng.integers(len(urls)))]
+        order = np.random.default_rng([seed, epoch, source_index]).permutation(len(urls))
+        mine = [urls[i] for i in order[self.rank::self.world_size][worker::n_workers]]
+        if not mine:
+            log.warning("source %d: rank %d worker %d has no shard (%d shards for %d ranks x %d workers)",
+                        source_index, self.rank, worker, len(urls), self.world_size, n_workers)
+            return
+        while True:
+            yield from mine
+            if self.batches_per_epoch is None:
+                return
+
+    def _skip(self, exn: Exception) -> bool:
+        self.stats["corrupt"] += 1
+        log.warning("skipping corrupt shard data (%d so far on this worker): %s", self.stats["corrupt"], exn)
+        return True
+
+    def _chunks(self, source_index: int, worker: int, n_workers: int, epoch: int):
+        """Scene visits of one source: ``_Chunk`` of at most ``max_buffered_frames`` frames."""
+        urls = self.worker_shards(source_index, worker, n_workers, epoch)
+        scene, frames = None, []
+        for url in urls:
+            for sample in wds.raw_samples([url], handler=self._skip, nodesplitter=None, workersplitter=None):
+                fields = wds.sample_fields(sample)
+                try:
+                    meta = json.loads(fields[fmt.META_FIELD])
+                    name, this_scene, split = meta["frame"], meta["scene"], meta.get("split")
+                except (KeyError, ValueError) as exc:
+                    self._skip(ValueError(f"{sample.get('__key__')} @ {url}: bad {fmt.META_FIELD} ({exc})"))
+                    continue
+                if self.config.split is not None and split != self.config.split:
+                    continue
+                if frames and (this_scene != scene or len(frames) >= self.max_buffered_frames):
+                    yield _Chunk(scene, frames)
+                    frames = []
+                scene = this_scene
+                frames.append((name, fields))
+            if frames:  # after the shuffle the next shard is usually another scene's: end the visit
+                yield _Chunk(scene, frames)
+                scene, frames = None, []
+
+    # -- view sets ----------------------------------------------------------------------------
+    def _choose(self, scene_source: SceneSource | None, chunk: _Chunk, k: int, rng) -> list[int] | None:
+        names = [n for n, _ in chunk.frames]
+        scored = scene_source.scores(chunk.scene) if scene_source is not None else None
+        if scored is None:
+            if scene_source is None and not self.stats["fallback_logged"]:
+                self.stats["fallback_logged"] = 1
+                log.warning("a stream source has no local folder with covisibility; using temporal neighbours")
+            return walk.temporal_window(len(names), k, rng, max_stride=self.config.temporal_max_stride)
+        all_names, S = scored
+        pos = {n: i for i, n in enumerate(all_names)}
+        have = [i for i, n in enumerate(names) if n in pos]
+        sub = S[np.ix_([pos[names[i]] for i in have], [pos[names[i]] for i in have])]
+        cfg = self.config
+        idx = walk.random_walk(sub, k, rng, min_overlap=cfg.min_overlap, max_overlap=cfg.max_overlap,
+                               weighted=cfg.weighted, max_restarts=cfg.max_restarts)
+        return None if idx is None else [have[i] for i in idx]
+
+    def __iter__(self):
+        info = torch.utils.data.get_worker_info()
+        worker, n_workers = (info.id, info.num_workers) if info is not None else (0, 1)
+        epoch, start_step = self._epoch.value, self._start_step.value
+        # The DataLoader takes batches from workers 0, 1, ... in turn; global batch g belongs to
+        # (virtual) worker g % n_workers. Rotating the ids makes real worker 0 the owner of batch
+        # start_step, so a resumed run yields exactly the batches from start_step on, in order.
+        worker = (worker + start_step) % n_workers
+        cfg = self.config
+        scene_sources = [SceneSource(s.folder, _all_splits(cfg)) if s.folder else None for s in self.sources]
+        chunks = [self._chunks(i, worker, n_workers, epoch) for i in range(len(self.sources))]
+        current: list[_Chunk | None] = [None] * len(self.sources)
+        live = list(range(len(self.sources)))
+        weights = np.array([s.weight for s in self.sources], dtype=np.float64)
+        walk_rng = np.random.default_rng([cfg.seed, epoch, self.rank, worker, 1])
+        quota = None
+        if self.batches_per_epoch is not None:
+            quota = len(range(worker, self.batches_per_epoch, n_workers))
+        skip = len(range(worker, start_step, n_workers))
+
+        def next_set(k):
+            """(source, chunk, frame indices) of the next view set, or None when every source ran dry."""
+            while live:
+                p = weights[live] / weights[live].sum()
+                s = live[int(walk_rng.choice(len(live), p=p))]
+                while True:
+                    chunk = current[s]
+                    if chunk is None or chunk.visits >= self.sets_per_visit:
+                        chunk = current[s] = next(chunks[s], None)
+                        if chunk is None:
+                            live.remove(s)
+                            break
+                    chunk.visits += 1
+                    idx = self._choose(scene_sources[s], chunk, k, walk_rng)
+                    if idx is not None:
+                        return s, chunk, idx
+                    chunk.visits = self.sets_per_visit  # this visit cannot give k views: move on
+                    self.stats["short_visits"] += 1
+            return None
+
+        j = 0
+        while quota is None or j < quota:
+            batch_rng = np.random.default_rng([cfg.seed, epoch, self.rank, worker, 2, j])
+            res = cfg.resolutions[int(batch_rng.integers(len(cfg.resolutions)))]
+            k = int(batch_rng.integers(cfg.num_views[0], cfg.num_views[1] + 1))
+            size, items, drawn = max(1, self.images_per_batch // k), [], 0
+            while drawn < size:
+                picked = next_set(k)
+                if picked is None:
+                    return  # sources exhausted (not resampled, no batches_per_epoch): drop the partial batch
+                if j < skip:  # resuming: advance the streams without decoding
+                    drawn += 1
+                    continue
+                _, chunk, idx = picked
+                try:
+                    frames = [decode_fields(chunk.frames[i][1]) for i in idx]
+                except ValueError as exc:
+                    self._skip(ValueError(f"{chunk.scene}: {exc}"))
+                    continue
+                items.append(build_views(frames, res, batch_rng, cfg))
+                drawn += 1
+            if j >= skip:
+                yield collate_views(items)
+            j += 1
+
+
+def _all_splits(config: LoaderConfig) -> LoaderConfig:
+    """The split filter applies to streamed samples; the covisibility lookup needs every scene."""
+    return replace(config, split=None)

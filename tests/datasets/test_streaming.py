@@ -1,0 +1,155 @@
+"""The streaming loader read for real over HTTP from a loopback server, with workers and simulated ranks."""
+
+import functools
+import http.server
+import logging
+import os
+import shutil
+import threading
+
+import pytest
+import torch
+
+from datasets import walk
+from datasets.multiview import LoaderConfig
+from datasets.reader import ShardDataset
+from datasets.streaming import StreamingMultiView, StreamSource
+from tests.datasets.loader_data import make_dataset
+
+RES = [(56, 42), (42, 56)]
+
+
+class _QuietHandler(http.server.SimpleHTTPRequestHandler):
+    def log_message(self, *args):
+        pass
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    """(local dataset folder, base URL) of tiny shards (about 3 frames each) served on 127.0.0.1."""
+    folder, _ = make_dataset(str(tmp_path_factory.mktemp("st")), n_scenes=4, n_frames=6, shard_bytes=50_000)
+    handler = functools.partial(_QuietHandler, directory=folder)
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    yield folder, f"http://127.0.0.1:{server.server_address[1]}/"
+    server.shutdown()
+    server.server_close()
+
+
+def _config(**kw):
+    return LoaderConfig(split=None, resolutions=RES, num_views=(2, 3), min_overlap=0.5, **kw)
+
+
+def _load(ds, workers):
+    loader = torch.utils.data.DataLoader(ds, batch_size=None, num_workers=workers)
+    return list(loader)
+
+
+def _frames(batches):
+    return [(s, f) for views in batches for v in views for s, f in zip(v["scene"], v["frame"])]
+
+
+def test_ranks_and_workers_read_disjoint_shards_over_http(served):
+    folder, url = served
+    manifest = ShardDataset(folder).manifest
+    shards = manifest["shards"]
+    assert len(shards) >= 8
+    frame_shard = {(scene, row[0]): row[2] for scene, e in manifest["scenes"].items() for row in e["frames"]}
+    src = StreamSource.from_folder(folder, base_url=url)
+    assert all(u.startswith("http://127.0.0.1") for u in src.urls)
+    seen = {}
+    for rank in (0, 1):
+        ds = StreamingMultiView([src], _config(), images_per_batch=6, sets_per_visit=2, rank=rank, world_size=2)
+        ds.set_epoch(3)
+        per_worker = [set(ds.worker_shards(0, w, 2, epoch=3)) for w in (0, 1)]
+        assert per_worker[0].isdisjoint(per_worker[1])
+        seen[rank] = per_worker
+        batches = _load(ds, workers=2)
+        assert batches
+        frames = set(_frames(batches))
+        # every frame lives in one shard, so what a rank saw must come from its own shards
+        mine = {u.rsplit("/", 1)[-1] for ws in per_worker for u in ws}
+        assert frames <= {frame for frame, shard in frame_shard.items() if shard in mine}
+        seen[f"frames{rank}"] = frames
+        for views in batches:
+            assert len({tuple(v["img"].shape) for v in views}) == 1
+            for b in range(len(views[0]["scene"])):
+                names = [v["frame"][b] for v in views]
+                assert len(set(names)) == len(names) and len({v["scene"][b] for v in views}) == 1
+    all_shards = [s for r in (0, 1) for w in seen[r] for s in w]
+    assert len(all_shards) == len(set(all_shards)) == len(shards)  # disjoint and covering
+    assert seen["frames0"].isdisjoint(seen["frames1"])
+
+
+def test_view_sets_connected_and_deterministic(served):
+    folder, url = served
+    src = StreamSource.from_folder(folder, base_url=url)
+    cfg = _config()
+    ds = StreamingMultiView([src], cfg, images_per_batch=6, rank=0, world_size=1)
+    first = _load(ds, workers=2)
+    again = _load(ds, workers=2)
+    digest = lambda bs: [(v["scene"], v["frame"], float(v["img"].sum())) for views in bs for v in views]  # noqa: E731
+    assert digest(first) == digest(again)
+    ds.set_epoch(1)
+    assert digest(_load(ds, workers=2)) != digest(first)
+    from datasets.multiview import SceneSource
+    scores = SceneSource(folder, cfg)
+    for views in first:
+        for b in range(len(views[0]["scene"])):
+            names, S = scores.scores(views[0]["scene"][b])
+            idx = [names.index(v["frame"][b]) for v in views]
+            assert walk.is_connected(idx, walk.adjacency(S, cfg.min_overlap))
+
+
+def test_resampled_epochs_have_fixed_length_and_resume(served):
+    folder, url = served
+    src = StreamSource.from_folder(folder, base_url=url)
+    ds = StreamingMultiView([src], _config(), images_per_batch=6, resampled=True, batches_per_epoch=5,
+                            rank=1, world_size=2)
+    full = _load(ds, workers=2)
+    assert len(full) == 5
+    ds.set_epoch(0, start_step=3)
+    resumed = _load(ds, workers=2)
+    key = lambda bs: [(v["scene"], v["frame"]) for views in bs for v in views]  # noqa: E731
+    assert key(resumed) == key(full[3:])
+    with pytest.raises(ValueError, match="batches_per_epoch"):
+        StreamingMultiView([src], _config(), resampled=True)
+
+
+def test_memory_bound_and_several_sets_per_visit(served):
+    folder, url = served
+    src = StreamSource.from_folder(folder, base_url=url)
+    ds = StreamingMultiView([src], _config(), images_per_batch=3, max_buffered_frames=3, sets_per_visit=3,
+                            rank=0, world_size=1)
+    chunks = list(ds._chunks(0, 0, 1, epoch=0))
+    assert chunks and max(len(c.frames) for c in chunks) <= 3
+    assert sum(len(c.frames) for c in chunks) == 24
+    with pytest.raises(ValueError, match="max_buffered_frames"):
+        StreamingMultiView([src], _config(), max_buffered_frames=2)
+
+
+def test_corrupt_shard_is_skipped_with_a_counted_warning(served, tmp_path, caplog):
+    folder, _ = served
+    local = str(tmp_path / "copy")
+    shutil.copytree(folder, local)
+    names = [s["name"] for s in ShardDataset(local).manifest["shards"]]
+    bad = os.path.join(local, names[2])
+    with open(bad, "r+b") as f:  # cut it in the middle of a member
+        f.truncate(os.path.getsize(bad) // 2 + 100)
+    src = StreamSource.from_folder(local)
+    ds = StreamingMultiView([src], _config(), images_per_batch=2, rank=0, world_size=1)
+    with caplog.at_level(logging.WARNING, logger="datasets.streaming"):
+        batches = list(ds)
+    assert ds.stats["corrupt"] >= 1
+    assert "skipping corrupt shard data (1 so far" in caplog.text and names[2] in caplog.text
+    good = list(StreamingMultiView([StreamSource.from_folder(folder)], _config(), images_per_batch=2,
+                                   rank=0, world_size=1))
+    assert 0 < len(batches) <= len(good)
+
+
+def test_rank_from_environment(served, monkeypatch):
+    folder, url = served
+    monkeypatch.setenv("RANK", "1")
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    ds = StreamingMultiView([StreamSource.from_folder(folder, base_url=url)], _config())
+    assert (ds.rank, ds.world_size) == (1, 2)
