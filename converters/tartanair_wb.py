@@ -29,7 +29,6 @@ the HF split of each frame is kept in ``extra.hf_split``.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import re
@@ -171,8 +170,8 @@ class TartanAirWBConverter(Converter):
         env = scene.name
         cutoff = sky_cutoff_m(env)
         cameras: dict[str, dict[str, np.ndarray]] = {}
-        with contextlib.ExitStack() as stack:
-            h5_files: dict[str, h5py.File] = {}
+        open_h5: list = [None, None]  # (name, h5py.File): one file open at a time; rows come in pair order
+        try:
             for split, pair, view, h5_file, row, index_file, env_with_condition in scene.data["frames"]:
                 if split not in cameras:
                     cameras[split] = self.load_cameras(split)
@@ -183,9 +182,11 @@ class TartanAirWBConverter(Converter):
                                           f"no row for pair {pair} (the file has {len(cams[ext_name])})")
                 h5_path = self.path(h5_file)
                 with self.reading(h5_path):
-                    if h5_file not in h5_files:
-                        h5_files[h5_file] = stack.enter_context(h5py.File(h5_path, "r"))
-                    h5 = h5_files[h5_file]
+                    if open_h5[0] != h5_file:
+                        if open_h5[1] is not None:
+                            open_h5[1].close()
+                        open_h5[:] = [h5_file, h5py.File(h5_path, "r")]
+                    h5 = open_h5[1]
                     image = np.asarray(h5[f"img{view}"][row])
                     depth = np.asarray(h5[f"depth{view}"][row], dtype=np.float32)
                     if image.ndim != 3 or image.shape[2] != 3 or depth.shape != image.shape[:2]:
@@ -214,6 +215,9 @@ class TartanAirWBConverter(Converter):
                     extra={"hf_split": split, "pair": pair, "view": view, "condition": env_with_condition,
                            "h5_row": row},
                 )
+        finally:
+            if open_h5[1] is not None:
+                open_h5[1].close()
 
 
 def main(argv=None) -> int:

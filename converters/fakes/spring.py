@@ -33,11 +33,15 @@ def right_of(world_from_left: np.ndarray) -> np.ndarray:
     return world_from_left @ shift
 
 
-def disparity_2x(geometry, K, world_from_cam, width, height) -> np.ndarray:
+def render_2x(geometry, K, world_from_cam, width, height):
+    """RGB and z-depth on the 2x grid; ``[::2, ::2]`` of either is exactly the image-size render."""
     v, u = np.meshgrid(np.arange(2 * height) / 2.0, np.arange(2 * width) / 2.0, indexing="ij")
-    _, z = geometry.render_rays(K, world_from_cam, u, v)
+    return geometry.render_rays(K, world_from_cam, u, v)
+
+
+def disparity_from_depth(K, z_2x: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore"):
-        disp = np.where(z > 0, K[0, 0] * BASELINE_M / z, 0.0).astype(np.float32)  # sky: 0
+        disp = np.where(z_2x > 0, K[0, 0] * BASELINE_M / z_2x, 0.0).astype(np.float32)  # sky: 0
     disp[EVEN_NAN] = disp[ODD_NAN] = np.nan
     return disp
 
@@ -63,9 +67,10 @@ def write(root: str, n_scenes: int = 2, n_frames: int = 3, width: int = 64, heig
             intrinsics.append(f"{K[0, 0]:.17g} {K[1, 1]:.17g} {K[0, 2]:.17g} {K[1, 2]:.17g}")
             extrinsics.append(" ".join(f"{x:.17g}" for x in invert_rigid(world_from_left).reshape(-1)))
             for side, T in (("left", world_from_left), ("right", right_of(world_from_left))):
-                rgb, depth = geometry.render(K, T, width, height)
-                write_png(os.path.join(d, f"frame_{side}", f"frame_{side}_{n}.png"), rgb)
-                disp = disparity_2x(geometry, K, T, width, height)
+                rgb_2x, z_2x = render_2x(geometry, K, T, width, height)
+                depth = z_2x[::2, ::2]
+                write_png(os.path.join(d, f"frame_{side}", f"frame_{side}_{n}.png"), rgb_2x[::2, ::2])
+                disp = disparity_from_depth(K, z_2x)
                 with h5py.File(os.path.join(d, f"disp1_{side}", f"disp1_{side}_{n}.dsp5"), "w") as f:
                     f.create_dataset("disparity", data=disp, compression="gzip")
                 # Left sky maps at the disparity's 2x size, right ones at the image size.
