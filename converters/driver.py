@@ -26,14 +26,17 @@ byte-identical shards. Changing an option that changes bytes (converter version,
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
 import glob
 import importlib
+import inspect
 import multiprocessing
 import os
 import re
 import shutil
 import sys
+import textwrap
 import time
 import traceback
 from typing import Iterator
@@ -470,18 +473,37 @@ def parse_part(text: str) -> tuple[int, int]:
     return int(m.group(1)), int(m.group(2))
 
 
+def field_docstrings(config_class) -> dict[str, str]:
+    """The one-line docstrings written under dataclass fields (nerfstudio style), by field name."""
+    docs = {}
+    for klass in reversed(config_class.__mro__):
+        try:
+            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        except (OSError, TypeError, SyntaxError):
+            continue
+        body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+        for prev, node in zip(body, body[1:]):
+            if isinstance(prev, ast.AnnAssign) and isinstance(prev.target, ast.Name) and \
+                    isinstance(node, ast.Expr) and isinstance(getattr(node, "value", None), ast.Constant) \
+                    and isinstance(node.value.value, str):
+                docs[prev.target.id] = " ".join(node.value.value.split())
+    return docs
+
+
 def _config_arguments(ap: argparse.ArgumentParser, config_class) -> list[str]:
     names = []
+    docs = field_docstrings(config_class)
     for f in dataclasses.fields(config_class):
         if f.name == "root":
             continue
         flag = "--" + f.name.replace("_", "-")
         default = f.default if f.default is not dataclasses.MISSING else None
+        help_text = f"{docs.get(f.name, '')} (default {default!r})".strip()
         if isinstance(default, bool):
-            ap.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default)
+            ap.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default, help=help_text)
         else:
             typ = type(default) if default is not None and not isinstance(default, (list, tuple)) else str
-            ap.add_argument(flag, dest=f.name, type=typ, default=default, help=f"(default {default!r})")
+            ap.add_argument(flag, dest=f.name, type=typ, default=default, help=help_text)
         names.append(f.name)
     return names
 

@@ -45,7 +45,7 @@ def contact_sheet(ds: ShardDataset, scene: str, out: str, n_frames: int = 4) -> 
             shown = np.where(f.valid, f.depth, np.nan)
             im = ax[1].imshow(shown, cmap="turbo", vmin=vmin, vmax=vmax)
             fig.colorbar(im, ax=ax[1], fraction=0.046, pad=0.02).set_label(f"z-depth ({unit})", fontsize=7)
-            ax[1].set_title(f"depth, {100 * f.valid.mean():.0f}% valid", fontsize=8)
+            ax[1].set_title(f"depth, {100 * f.valid.mean():.1f}% valid", fontsize=8)
             ax[2].imshow(f.valid, cmap="gray", vmin=0, vmax=1)
         else:
             ax[1].text(0.5, 0.5, "no depth", ha="center", va="center")

@@ -205,3 +205,9 @@ def test_dotted_names_get_legal_keys_and_originals_are_kept(tmp_path):
     frame = ds.read_frame("geo_4_2019-03-17T16_16_24.807705", "DSC0002.JPG")
     assert frame.meta["frame"] == "DSC0002.JPG" and "." not in frame.meta["scene_key"]
     assert frame.masks["sky"].shape == (12, 16) and frame.meta["is_metric"] and frame.meta["depth_unit"] == "m"
+
+
+def test_config_docstrings_become_cli_help(capsys):
+    with pytest.raises(SystemExit):
+        driver.main(BlendedMVSConverter, ["--help"])
+    assert "Comma-separated PIDs to leave out" in capsys.readouterr().out
