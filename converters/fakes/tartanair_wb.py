@@ -36,7 +36,7 @@ def sky_depth(cutoff: float, height: int, width: int) -> np.ndarray:
 def write(root: str, n_scenes: int = 2, n_frames: int = 3, width: int = 64, height: int = 48) -> Truth:
     geometry = open_sky_scene()
     n_pairs = max(2, (n_frames + 1) // 2)  # at least one pair in each HF split
-    rows = {split: [] for split in HF_SPLITS}  # per split: (env, envs, img0, img1, d0, d1, T0, T1, K)
+    rows = {split: [] for split in HF_SPLITS}  # per HF split, per pair: (env, conditions, views, K)
     scenes = {}
     for s in range(n_scenes):
         env, conditions, split = ENVIRONMENTS[s] if s < len(ENVIRONMENTS) else (
@@ -59,7 +59,7 @@ def write(root: str, n_scenes: int = 2, n_frames: int = 3, width: int = 64, heig
                 raw = np.where(depth > 0, depth, sky_depth(cutoff, height, width)).astype(np.float32)
                 if view == 1:
                     raw[-2, 3], truth_depth[-2, 3] = np.nan, 0  # a broken render pixel: invalid, not sky
-                views.append((rgb, raw, T))
+                views.append((rgb, raw, T))  # what the HDF5 row and the extrinsics npz hold
                 frames.append(FrameTruth(f"{hf}_{pair:08d}_{view}", T, K, truth_depth, width, height))
             rows[hf].append((env, conditions, views, K))
         scenes[env] = SceneTruth(env, frames, split=split)
