@@ -78,7 +78,7 @@ class ETH3DConverter(Converter):
 
     def _model(self, scene: SceneRef, which: str) -> list[colmap.ColmapImage]:
         folder = self.path(scene.name, which)
-        with self.reading(os.path.join(folder, "images.txt")):
+        with self.reading(folder):
             return colmap.read_model(folder)
 
     def read_scene(self, scene: SceneRef):

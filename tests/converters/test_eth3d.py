@@ -115,3 +115,11 @@ def test_missing_depth_is_named(tmp_path):
     s = convert(ETH3DConverter, str(tmp_path / "raw"), str(tmp_path / "out"))
     assert s.failed == 1 and s.failures[0]["file"] == "delivery_area/ground_truth_depth/dslr_images/DSC_0286.JPG"
     assert "missing" in s.failures[0]["error"]
+
+
+def test_broken_calibration_is_named(tmp_path):
+    fake.write(str(tmp_path / "raw"), n_scenes=2, n_frames=2)
+    (tmp_path / "raw" / "relief" / "dslr_calibration_jpg" / "cameras.txt").write_text("1 THIN_PRISM_FISHEYE 64 48 1 2\n")
+    s = convert(ETH3DConverter, str(tmp_path / "raw"), str(tmp_path / "out"))
+    assert s.failed == 1 and s.failures[0]["scene"] == "relief"
+    assert s.failures[0]["file"] == "relief/dslr_calibration_jpg"

@@ -105,3 +105,16 @@ def test_depth_shape_mismatch_is_named(tmp_path, shape):
     s = convert(MegaDepthConverter, str(tmp_path / "raw"), str(tmp_path / "out"))
     assert s.failed == 1 and s.failures[0]["scene"] == "0015_1"
     assert ("10x10" in s.failures[0]["error"]) or ("2-D" in s.failures[0]["error"])
+
+
+def test_binary_sfm_model_reads_the_same(tmp_path):
+    truth = fake.write(str(tmp_path / "raw"), n_scenes=2, n_frames=2)
+    model = tmp_path / "raw" / "0000" / "sparse" / "manhattan" / "0"
+    pycolmap.Reconstruction(str(model)).write_binary(str(model))
+    for f in ("cameras.txt", "images.txt", "points3D.txt"):
+        os.remove(model / f)
+    s = convert(MegaDepthConverter, str(tmp_path / "raw"), str(tmp_path / "out"))
+    assert s.failed == 0
+    f = ShardDataset(str(tmp_path / "out" / "megadepth")).read_frame("0000_0", truth.scenes["0000_0"].frames[1].name)
+    np.testing.assert_allclose(f.K, truth.scenes["0000_0"].frames[1].K, atol=1e-9)
+    np.testing.assert_allclose(f.world_from_cam, truth.scenes["0000_0"].frames[1].world_from_cam, atol=1e-9)
