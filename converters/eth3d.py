@@ -88,10 +88,12 @@ class ETH3DConverter(Converter):
         targets = {}
         if os.path.isdir(self.path(scene.name, UNDISTORTED_MODEL)):
             targets = {os.path.basename(im.name): im.camera for im in self._model(scene, UNDISTORTED_MODEL)}
+        maps_cache: dict = {}  # the photos of a scene share a few cameras; a full-size map takes seconds
         for im in sorted(images, key=lambda im: os.path.basename(im.name)):
-            yield self._frame(scene, im, targets.get(os.path.basename(im.name)))
+            yield self._frame(scene, im, targets.get(os.path.basename(im.name)), maps_cache)
 
-    def _frame(self, scene: SceneRef, im: colmap.ColmapImage, target: camera.CameraModel | None) -> Frame:
+    def _frame(self, scene: SceneRef, im: colmap.ColmapImage, target: camera.CameraModel | None,
+               maps_cache: dict) -> Frame:
         base = os.path.basename(im.name)
         img_path = self.path(scene.name, IMAGE_DIR, base)
         depth_path = self.path(scene.name, DEPTH_DIR, base)
@@ -112,7 +114,10 @@ class ETH3DConverter(Converter):
         if not isinstance(target, camera.Pinhole):
             raise ConversionError(os.path.join(scene.name, UNDISTORTED_MODEL, "cameras.txt"),
                                   f"undistorted camera of {base} is {type(target).__name__}, not a pinhole")
-        maps = camera.undistortion_maps(model, target.pinhole_K(), target.width, target.height)
+        cache_key = (repr(model), repr(target))
+        if cache_key not in maps_cache:
+            maps_cache[cache_key] = camera.undistortion_maps(model, target.pinhole_K(), target.width, target.height)
+        maps = maps_cache[cache_key]
         rgb = camera.remap_image(rgb, maps)
         depth = camera.remap_nearest(depth, maps, fill=0)
         K, world_from_cam = maps.K, invert_rigid(im.cam_from_world)

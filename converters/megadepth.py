@@ -20,9 +20,9 @@ they are what COLMAP's image undistorter made from the model's camera, so K is t
 through ``pycolmap.undistort_camera`` (default options: the PINHOLE camera and size COLMAP writes),
 with COLMAP's 0.5 pixel-centre offset removed (``camera.from_colmap``) and scaled to the photo's
 actual size per axis (``geometry.scale_intrinsics``); a photo whose aspect does not match fails.
-JPEG bytes pass through. Depth: non-finite -> 0. An ``.h5`` holding negative or integer values is an
-ordinal mask: the frame keeps its image and pose, has no depth, and says why in
-``extra.depth_rejected``. Split: ``val`` for MapAnything's 0015_0, 0015_1 and 0022_0, else ``train``.
+JPEG bytes pass through. Depth: non-finite -> 0. An ``.h5`` holding negative values, an integer
+dtype, or only whole-number labels up to 255 is an ordinal mask: the frame keeps its image and
+pose, has no depth, and says why in ``extra.depth_rejected``. Split: ``val`` for MapAnything's 0015_0, 0015_1 and 0022_0, else ``train``.
 """
 
 from __future__ import annotations
@@ -68,9 +68,12 @@ def ordinal_reason(depth: np.ndarray) -> str | None:
     """Why an .h5 'depth' is an ordinal / semantic mask rather than depth, or None if it looks like depth."""
     if np.issubdtype(depth.dtype, np.integer) or depth.dtype == bool:
         return f"ordinal mask: integer values ({depth.dtype}), not depth"
-    lo = np.nanmin(depth) if depth.size else 0
-    if lo < 0:
-        return f"ordinal mask: negative values (min {float(lo):g}), not depth"
+    finite = depth[np.isfinite(depth)]
+    if finite.size and finite.min() < 0:
+        return f"ordinal mask: negative values (min {float(finite.min()):g}), not depth"
+    # Real MVS depth is never all whole numbers; a float file of small labels (0..3) is a mask.
+    if finite.size and finite.max() > 0 and finite.max() <= 255 and np.all(finite == np.round(finite)):
+        return f"ordinal mask: only whole-number labels (max {float(finite.max()):g}), not depth"
     return None
 
 

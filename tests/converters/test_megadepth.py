@@ -66,6 +66,9 @@ def test_ordinal_reason():
     assert ordinal_reason(np.array([[0.0, 2.5]], np.float32)) is None
     assert "negative" in ordinal_reason(np.array([[-1.0, 2.0]], np.float32))
     assert "integer" in ordinal_reason(np.array([[0, 3]], np.uint8))
+    assert "whole-number" in ordinal_reason(np.array([[0.0, 1.0], [3.0, 2.0]], np.float32))
+    assert ordinal_reason(np.zeros((2, 2), np.float32)) is None  # empty depth is depth with no values
+    assert ordinal_reason(np.array([[0.0, 1.5, np.nan]], np.float32)) is None
 
 
 def test_rectified_intrinsics_follow_colmap_undistorter():
