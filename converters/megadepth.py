@@ -22,7 +22,8 @@ with COLMAP's 0.5 pixel-centre offset removed (``camera.from_colmap``) and scale
 actual size per axis (``geometry.scale_intrinsics``); a photo whose aspect does not match fails.
 JPEG bytes pass through. Depth: non-finite -> 0. An ``.h5`` holding negative values, an integer
 dtype, or only whole-number labels up to 255 is an ordinal mask: the frame keeps its image and
-pose, has no depth, and says why in ``extra.depth_rejected``. Split: ``val`` for MapAnything's 0015_0, 0015_1 and 0022_0, else ``train``.
+pose, has no depth, and says why in ``extra.depth_rejected``. Split: ``val`` for MapAnything's
+0015_0, 0015_1 and 0022_0, else ``train``.
 """
 
 from __future__ import annotations
