@@ -53,13 +53,20 @@ def encode_frame(frame: fmt.Frame, *, dataset: str, scene: fmt.SceneRef, is_metr
     T, K = check_camera(frame)
     members: list[tuple[str, bytes]] = []
 
+    transforms = list(frame.transforms)
     if isinstance(frame.image, (bytes, bytearray)):
         image_bytes = bytes(frame.image)
-        image_format = frame.image_format or io.sniff_image_format(image_bytes)
         try:
+            image_format = io.sniff_image_format(image_bytes)
             width, height = io.image_size(image_bytes)
+            if not io.is_plain_rgb(image_bytes):
+                # Grey, alpha, palette or 16-bit sources: store 8-bit RGB so every reader sees the same.
+                image_bytes = io.encode_image(io.decode_image(image_bytes), image_format, jpeg_quality)
+                transforms.append({"op": "to_rgb8", "why": "source image was not 8-bit RGB"})
         except ValueError as exc:
             _fail(frame, str(exc))
+        if frame.image_format not in (None, image_format):
+            _fail(frame, f"image bytes are {image_format} but the converter said {frame.image_format}")
     else:
         rgb = np.asarray(frame.image)
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
@@ -120,7 +127,7 @@ def encode_frame(frame: fmt.Frame, *, dataset: str, scene: fmt.SceneRef, is_metr
         "image_format": image_format,
         "masks": sorted(frame.masks),
         "source_files": list(frame.source_files),
-        "transforms": list(frame.transforms),
+        "transforms": transforms,
         "converter_version": converter_version,
         "extra": frame.extra,
     }

@@ -178,8 +178,8 @@ def encode_image(rgb: np.ndarray, fmt: str = "jpg", jpeg_quality: int = 95) -> b
     return buf.tobytes()
 
 
-def image_size(data: bytes) -> tuple[int, int]:
-    """(width, height) of an encoded JPEG or PNG from its header, without decoding the pixels.
+def image_info(data: bytes) -> tuple[int, int, int, int]:
+    """(width, height, channels, bits per channel) of an encoded JPEG or PNG, from its header only.
 
     Also rejects files that are visibly truncated: a JPEG without an end-of-image marker in its
     last kilobyte, a PNG without its IEND chunk. (Entropy-coded JPEG data can never contain the
@@ -187,11 +187,12 @@ def image_size(data: bytes) -> tuple[int, int]:
     """
     kind = sniff_image_format(data)
     if kind == "png":
-        if len(data) < 24 or data[12:16] != b"IHDR":
+        if len(data) < 26 or data[12:16] != b"IHDR":
             raise ValueError("PNG without an IHDR header")
         if b"IEND" not in data[-64:]:
             raise ValueError("PNG truncated (no IEND chunk at the end)")
-        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+        channels = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}.get(data[25], 0)  # colour type; 3 = palette
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big"), channels, data[24]
     if b"\xff\xd9" not in data[-1024:]:
         raise ValueError("JPEG truncated (no end-of-image marker)")
     i = 2
@@ -204,9 +205,25 @@ def image_size(data: bytes) -> tuple[int, int]:
             continue
         length = int.from_bytes(data[i + 2:i + 4], "big")
         if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # start of frame
-            return int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7], "big")
+            return (int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7], "big"),
+                    data[i + 9], data[i + 4])
         i += 2 + length
     raise ValueError("JPEG has no start-of-frame header")
+
+
+def image_size(data: bytes) -> tuple[int, int]:
+    """(width, height) of an encoded JPEG or PNG from its header (see ``image_info``)."""
+    return image_info(data)[:2]
+
+
+def is_plain_rgb(data: bytes) -> bool:
+    """True when encoded bytes are 8-bit, 3-channel colour (what a shard's image member must be).
+
+    PNG palette images are excluded too: readers other than ours would not see RGB.
+    """
+    kind = sniff_image_format(data)
+    _, _, channels, bits = image_info(data)
+    return channels == 3 and bits == 8 and (kind == "jpg" or data[25] == 2)
 
 
 def sniff_image_format(data: bytes) -> str:

@@ -112,3 +112,22 @@ def test_image_size_from_header_and_truncation(fmt_):
     assert io.image_size(data) == (53, 37)
     with pytest.raises(ValueError, match="truncated"):
         io.image_size(data[: len(data) // 2])
+
+
+def test_non_rgb_image_bytes_are_stored_as_rgb():
+    import cv2
+    from datasets.encode import encode_frame
+    from datasets.format import Frame, SceneRef
+
+    rgba = np.dstack([np.random.default_rng(5).integers(0, 255, (6, 8, 3), dtype=np.uint8), np.full((6, 8), 9, np.uint8)])
+    png = cv2.imencode(".png", rgba)[1].tobytes()
+    grey = cv2.imencode(".jpg", rgba[:, :, 0])[1].tobytes()
+    assert not io.is_plain_rgb(png) and not io.is_plain_rgb(grey)
+    assert io.is_plain_rgb(io.encode_image(rgba[:, :, :3], "png")) and io.is_plain_rgb(io.encode_image(rgba[:, :, :3]))
+    for data in (png, grey):
+        f = Frame(name="a", image=data, world_from_cam=np.eye(4), K=np.array([[5.0, 0, 4], [0, 5, 3], [0, 0, 1]]))
+        _, members = encode_frame(f, dataset="d", scene=SceneRef("s"), is_metric=True, is_synthetic=False,
+                                  converter_version="1")
+        image = dict(members)[[k for k, _ in members if k.startswith("image.")][0]]
+        assert io.is_plain_rgb(image)
+        assert '"to_rgb8"' in dict(members)["meta.json"].decode()
