@@ -1,0 +1,207 @@
+"""DL3DV-10K -> shards. Not metric (COLMAP SfM, arbitrary scale). No depth: images and cameras only.
+
+Native layout, as distributed (``DL3DV/DL3DV-ALL-{480P,960P,2K,4K}`` on Hugging Face,
+``scripts/download.py`` extracts ``<batch>/<hash>.zip`` into ``<root>/<batch>/``)::
+
+    <root>/<batch>/<hash>/transforms.json        nerfstudio: w, h, fl_x, fl_y, cx, cy, k1, k2, p1, p2,
+                                                 camera_model ("OPENCV"), applied_transform (3x4),
+                                                 frames [{file_path, transform_matrix, colmap_im_id}]
+    <root>/<batch>/<hash>/images_4/frame_00001.png   960P (images_8: 480P, images_2: 2K, images: 4K)
+    <root>/<batch>/<hash>/colmap/ ...                  (ColmapCache download; ignored)
+
+``<batch>`` is ``1K`` .. ``11K``, ``<hash>`` 64 hex digits; the scene is named ``<batch>_<hash>``.
+
+Conventions applied:
+- Pose: ``transform_matrix`` is camera-to-world with OpenGL camera axes (x right, y up, z back) in
+  nerfstudio's re-axed world ``X_ns = A X_colmap`` where ``A`` is the file's ``applied_transform``
+  (it differs between nerfstudio versions, so it is always read from the file). Output, in the
+  COLMAP reconstruction's world: ``world_from_cam = inv(A) @ transform_matrix @ diag(1, -1, -1, 1)``.
+- Intrinsics: ``w, h, fl_x, ..`` describe the native capture (3840 x 2160) even in the down-sampled
+  releases, whose ``file_path`` still says ``images/``. The image is looked up in the folder the
+  file names, else in ``images_4``, ``images_8``, ``images_2`` (``--image-folder`` forces one), and
+  the intrinsics are scaled to the size actually read: ``f -> f s``, ``c -> c s`` in nerfstudio's
+  pixel convention (COLMAP's: pixel centres at 0.5), then ``c - 0.5`` for ours.
+- Distortion: ``OPENCV`` (k1, k2, p1, p2; ``OPENCV_FISHEYE`` k1..k4) is undistorted with
+  ``converters/camera.py`` to the pinhole with the same focal lengths and principal point and the
+  same size (bilinear; pixels whose ray leaves the image are black). Without distortion the
+  image bytes pass through untouched.
+- Depth: none (``Frame.depth = None``, so ``has_depth`` is false in every frame and scene).
+- Split: ``val`` for the scenes whose hash appears in ``--val-list`` (a file such as the
+  DL3DV-Benchmark's ``benchmark-meta.csv``: any 64-hex-digit token in it counts), else ``train``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+from datasets import io
+from datasets.format import Frame, SceneRef
+from datasets.geometry import OPENCV_FROM_OPENGL, invert_rigid, is_proper_rotation
+
+from . import driver
+from .base import ConversionError, Converter, ConverterConfig
+from .camera import OpenCV, OpenCVFisheye, Pinhole, remap_image, undistortion_maps
+
+IMAGE_FOLDERS = ("images_4", "images_8", "images_2", "images")
+CAMERA_KEYS = ("w", "h", "fl_x", "fl_y", "cx", "cy", "k1", "k2", "k3", "k4", "p1", "p2", "camera_model")
+_HASH = re.compile(r"\b[0-9a-f]{64}\b")
+
+
+@dataclass
+class DL3DVConfig(ConverterConfig):
+    image_folder: str = ""
+    """Image folder inside each scene (images_4 = 960P, images_8 = 480P); empty: the first that exists."""
+    val_list: str = ""
+    """A file listing the val scenes' hashes (e.g. DL3DV-Benchmark benchmark-meta.csv); empty: all train."""
+
+
+def natural_key(text: str):
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", text)]
+
+
+def matrix(value, rows: int, name: str) -> np.ndarray:
+    """A (rows, 4) float matrix from nested lists, padded to (4, 4) with [0, 0, 0, 1]."""
+    m = np.asarray(value, dtype=np.float64)
+    if m.shape not in ((rows, 4), (4, 4)) or not np.isfinite(m).all():
+        raise ValueError(f"{name} must be {rows}x4 finite numbers, got shape {m.shape}")
+    out = np.eye(4)
+    out[: m.shape[0]] = m
+    return out
+
+
+def camera_model(params: dict, width: int, height: int):
+    """The distorted camera of the shipped image size from nerfstudio intrinsics of the size (w, h)."""
+    sx, sy = width / float(params["w"]), height / float(params["h"])
+    if abs(sx - sy) > 0.01 * max(sx, sy):
+        raise ValueError(f"image is {width}x{height} but transforms.json says {params['w']}x{params['h']}: "
+                         f"not one scale factor")
+    fx, fy = float(params["fl_x"]) * sx, float(params["fl_y"]) * sy
+    cx, cy = float(params["cx"]) * sx - 0.5, float(params["cy"]) * sy - 0.5
+    kind = params.get("camera_model", "OPENCV")
+    k = [float(params.get(n, 0.0)) for n in ("k1", "k2", "k3", "k4", "p1", "p2")]
+    if kind == "PINHOLE" or (kind in ("OPENCV", "OPENCV_FISHEYE") and not any(k)):
+        return Pinhole(width, height, fx, fy, cx, cy)
+    if kind == "OPENCV":
+        if k[2] or k[3]:
+            raise ValueError("OPENCV camera with k3/k4: nerfstudio's OPENCV has k1, k2, p1, p2 only")
+        return OpenCV(width, height, fx, fy, cx, cy, k1=k[0], k2=k[1], p1=k[4], p2=k[5])
+    if kind == "OPENCV_FISHEYE":
+        return OpenCVFisheye(width, height, fx, fy, cx, cy, k1=k[0], k2=k[1], k3=k[2], k4=k[3])
+    raise ValueError(f"camera_model {kind!r} is not supported")
+
+
+class DL3DVConverter(Converter):
+    """DL3DV-10K: 10k real videos reconstructed with COLMAP; images and cameras only, not metric."""
+
+    name = "dl3dv"
+    license = "DL3DV-10K Terms of Use + CC BY-NC 4.0"
+    is_metric = False
+    is_synthetic = False
+    version = "1"
+    config_class = DL3DVConfig
+
+    def list_scenes(self) -> list[SceneRef]:
+        val = set()
+        if self.config.val_list:
+            with open(self.config.val_list) as f:
+                val = set(_HASH.findall(f.read().lower()))
+        scenes = []
+        for batch in sorted(os.listdir(self.root)):
+            if not os.path.isdir(self.path(batch)):
+                continue
+            for h in sorted(os.listdir(self.path(batch))):
+                d = self.path(batch, h)
+                if os.path.isdir(d) and (os.path.exists(os.path.join(d, "transforms.json")) or
+                                         any(os.path.isdir(os.path.join(d, f)) for f in IMAGE_FOLDERS)):
+                    scenes.append(SceneRef(f"{batch}_{h}", "val" if h.lower() in val else "train",
+                                           {"dir": f"{batch}/{h}"}))
+        return scenes
+
+    def read_scene(self, scene: SceneRef):
+        d = scene.data["dir"]
+        meta_path = self.path(d, "transforms.json")
+        with self.reading(meta_path):
+            with open(meta_path) as f:
+                meta = json.load(f)
+            if "applied_transform" not in meta:
+                raise ValueError("no applied_transform: the world axes nerfstudio applied are unknown")
+            ns_from_colmap = matrix(meta["applied_transform"], 3, "applied_transform")
+            if not is_proper_rotation(ns_from_colmap[:3, :3]):
+                raise ValueError("applied_transform is not a proper rotation")
+            frames = sorted(meta["frames"], key=lambda fr: natural_key(os.path.basename(fr["file_path"])))
+            if not frames:
+                raise ValueError("no frames")
+        colmap_from_ns = invert_rigid(ns_from_colmap)
+        folder = None
+        cache: dict = {}
+        for fr in frames:
+            try:
+                T_gl = matrix(fr["transform_matrix"], 3, "transform_matrix")
+                # nerfstudio lets a frame override the scene's camera keys.
+                params = {k: fr.get(k, meta.get(k)) for k in CAMERA_KEYS if k in fr or k in meta}
+                file_path = fr["file_path"]
+            except (KeyError, ValueError, TypeError) as exc:
+                raise ConversionError(self.rel(meta_path), f"frame {fr.get('file_path')!r}: {type(exc).__name__}: {exc}")
+            if folder is None:
+                folder = self.image_folder(d, file_path)
+            img_path = self.path(d, folder, os.path.basename(file_path))
+            with self.reading(img_path):
+                with open(img_path, "rb") as f:
+                    data = f.read()
+                rgb = io.decode_image(data)
+            H, W = rgb.shape[:2]
+            with self.reading(meta_path):
+                key = (W, H) + tuple(sorted(params.items()))
+                if key not in cache:
+                    cache[key] = self.undistorter(params, W, H)
+                model, maps = cache[key]
+            transforms = [{"op": "axes", "from": "opengl"},
+                          {"op": "world", "from": "nerfstudio", "undo": "applied_transform",
+                           "colmap_from_nerfstudio": colmap_from_ns.tolist()}]
+            if (W, H) != (int(params["w"]), int(params["h"])):
+                transforms.append({"op": "scale_intrinsics", "from": [int(params["w"]), int(params["h"])], "to": [W, H],
+                                   "why": "transforms.json holds the native-resolution camera"})
+            if maps is None:
+                image, image_format = data, io.sniff_image_format(data)
+            else:
+                image, image_format = remap_image(rgb, maps), "jpg"
+                transforms.append({"op": "undistort", "model": params.get("camera_model", "OPENCV")})
+            yield Frame(
+                name=os.path.splitext(os.path.basename(file_path))[0], image=image, image_format=image_format,
+                world_from_cam=colmap_from_ns @ T_gl @ OPENCV_FROM_OPENGL,
+                K=model.pinhole_K() if maps is None else maps.K, depth=None,
+                source_files=[self.rel(img_path), self.rel(meta_path)], transforms=transforms,
+                extra={"colmap_im_id": fr.get("colmap_im_id")},
+            )
+
+    def image_folder(self, d: str, file_path: str) -> str:
+        """The scene's image folder: the configured one, else the first candidate holding this frame."""
+        named = os.path.dirname(file_path)
+        if self.config.image_folder:
+            return self.config.image_folder
+        for folder in dict.fromkeys((named,) + IMAGE_FOLDERS):
+            if os.path.exists(self.path(d, folder, os.path.basename(file_path))):
+                return folder
+        raise ConversionError(os.path.join(d, named, os.path.basename(file_path)),
+                              f"missing file (also looked in {', '.join(IMAGE_FOLDERS)})")
+
+    @staticmethod
+    def undistorter(params: dict, W: int, H: int):
+        """(camera model at the shipped size, undistortion maps or None when there is no distortion)."""
+        model = camera_model(params, W, H)
+        if isinstance(model, Pinhole):
+            return model, None
+        return model, undistortion_maps(model, model.pinhole_K(), W, H)
+
+
+def main(argv=None) -> int:
+    return driver.main(DL3DVConverter, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
