@@ -79,6 +79,15 @@ def read(path: str) -> SceneCovisibility:
                                  reason=str(f.attrs["reason"]))
 
 
+def read_params(path: str) -> dict | None:
+    """The stored parameters of one scene's file (without reading its matrix); None if absent or unreadable."""
+    try:
+        with h5py.File(path, "r") as f:
+            return json.loads(f.attrs["params"])
+    except (OSError, KeyError, ValueError):
+        return None
+
+
 def read_scene(folder: str, scene: str, manifest: dict | None = None) -> SceneCovisibility:
     manifest = manifest or mf.load(folder)
     return read(scene_path(folder, manifest["scenes"][scene]["key"], manifest))

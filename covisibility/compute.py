@@ -1,0 +1,245 @@
+"""Precompute pairwise covisibility for converted datasets: ``python -m covisibility.compute``.
+
+    python -m covisibility.compute                          # every converted dataset under ./shards
+    python -m covisibility.compute shards/blendedmvs --workers 2 --plot heatmaps/
+    python -m covisibility.compute shards/scannetpp --part 3/16 --device cuda
+
+Frames are read through the manifest (depth, valid mask, K, world_from_cam; JPEGs are not
+decoded), resized to the working resolution and scored by ``covisibility.core``; each scene's
+matrix goes to ``<dataset>/covisibility/<scene_key>.h5`` through ``datasets.covis`` (one file per
+scene, written atomically, so parts and workers never share a file). A scene whose file exists
+with the same parameters and the same input frames is skipped; anything else is recomputed.
+``--part I/N`` takes every N-th scene of the sorted scene list starting at I, as the converters do.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import glob
+import hashlib
+import json
+import multiprocessing
+import os
+import sys
+import time
+
+import torch
+from tqdm import tqdm
+
+from datasets import covis
+from datasets import format as fmt
+from datasets.reader import ShardDataset
+
+from .core import View, covisibility_matrix, to_working_resolution, tolerance
+
+ALGORITHM_VERSION = 1
+"""Bump when the scores change for the same inputs and parameters."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Params:
+    """The parameters stored with every result (defaults reproduce MapAnything's GT-depth recipe)."""
+
+    resolution: int = 224
+    """Long side of the working size, px; frames smaller than this are used as they are, not upsampled."""
+    abs_tol_m: float = 0.1
+    """Absolute depth tolerance, metres (MapAnything ``depth_assoc_error_thres``)."""
+    rel_tol: float = 0.005
+    """Relative depth tolerance, fraction of the point's depth in the target (``depth_assoc_rel_error_thres``)."""
+    temperature_m: float = 0.1
+    """MapAnything's ``depth_assoc_error_temp``, metres; adds ln(2) x this to the absolute tolerance."""
+    nonmetric_median_depth_m: float = 2.0
+    """Non-metric scenes are scored as if their median valid depth were this many metres."""
+
+
+def scene_params(params: Params, ds: ShardDataset, scene: str) -> dict:
+    """What a stored result must match to be reused: parameters, algorithm and the scene's frames."""
+    entry = ds.manifest["scenes"][scene]
+    frames = json.dumps([entry["frames"], ds.manifest["converter_version"], ds.manifest["options"]],
+                        sort_keys=True)
+    return {"algorithm_version": ALGORITHM_VERSION, **dataclasses.asdict(params),
+            "is_metric": bool(entry["is_metric"]), "input_sha1": hashlib.sha1(frames.encode()).hexdigest()}
+
+
+def compute_scene(ds: ShardDataset, scene: str, params: Params, device: str) -> covis.SceneCovisibility:
+    """Score one scene; data that cannot be scored gives an 'unavailable' result with the reason."""
+    info = ds.scene(scene)
+    wanted = scene_params(params, ds, scene)
+
+    def unavailable(reason: str) -> covis.SceneCovisibility:
+        return covis.SceneCovisibility(scene, info.frame_names, None, wanted, "unavailable", reason)
+
+    if not info.has_depth:
+        return unavailable("no frame of this scene has depth (the dataset ships none, e.g. DL3DV-10K)")
+    views = []
+    for name in info.frame_names:
+        try:
+            f = ds.read_frame(scene, name, decode_image=False)
+        except (ValueError, KeyError) as exc:
+            return unavailable(f"frame {name!r} cannot be read: {exc}")
+        if f.depth is None:
+            views.append(View(None, f.K, f.world_from_cam))
+        else:
+            views.append(to_working_resolution(f.depth, f.valid, f.K, f.world_from_cam, params.resolution))
+    abs_tol, rel_tol = tolerance(info.is_metric, views, params.abs_tol_m, params.rel_tol,
+                                 params.temperature_m, params.nonmetric_median_depth_m)
+    matrix = covisibility_matrix(views, abs_tol, rel_tol, device=device)
+    return covis.SceneCovisibility(scene, info.frame_names, matrix, dict(wanted, abs_tol_scene_units=abs_tol))
+
+
+def is_done(path: str, wanted: dict) -> bool:
+    """True when ``path`` holds a result computed with exactly ``wanted`` (extra stored keys allowed)."""
+    stored = covis.read_params(path)
+    return stored is not None and all(stored.get(k) == v for k, v in wanted.items())
+
+
+def _job(job) -> tuple[str, str, str]:
+    """Worker: compute and write one scene. Returns (scene, status or 'failed', message)."""
+    folder, scene, params, device, threads = job
+    if threads:
+        torch.set_num_threads(threads)
+    ds = ShardDataset(folder)
+    path = covis.scene_path(folder, ds.manifest["scenes"][scene]["key"], ds.manifest)
+    try:
+        result = compute_scene(ds, scene, params, device)
+    except Exception as exc:  # a bug or an I/O error: report it, keep going, write nothing
+        return scene, "failed", f"{type(exc).__name__}: {exc}"
+    covis.write(path, result)
+    return scene, result.status, result.reason
+
+
+@dataclasses.dataclass
+class Summary:
+    dataset: str
+    computed: int = 0
+    skipped: int = 0
+    unavailable: int = 0
+    failed: int = 0
+    seconds: float = 0.0
+    out_dir: str = ""
+
+    def line(self) -> str:
+        return (f"{self.dataset}: {self.computed} scenes computed ({self.unavailable} of them unavailable), "
+                f"{self.skipped} already done, {self.failed} failed in {self.seconds:.1f} s -> {self.out_dir}")
+
+
+def select_scenes(names: list[str], only: list[str] | None, part: int, of: int) -> list[str]:
+    """The sorted scenes of part ``part`` of ``of`` (round-robin), limited to ``only`` when given."""
+    mine = sorted(names)[part::of]
+    return [s for s in mine if s in set(only)] if only else mine
+
+
+def run(folder: str, params: Params = Params(), scenes: list[str] | None = None, workers: int = 1,
+        part: int = 0, of: int = 1, device: str = "cpu", plot_dir: str | None = None,
+        progress: bool = True) -> Summary:
+    t0 = time.time()
+    ds = ShardDataset(folder)
+    out_dir = covis.covisibility_dir(folder, ds.manifest)
+    summary = Summary(ds.dataset, out_dir=out_dir)
+    todo = []
+    for scene in select_scenes(ds.scene_names(), scenes, part, of):
+        path = covis.scene_path(folder, ds.manifest["scenes"][scene]["key"], ds.manifest)
+        for stale in glob.glob(glob.escape(path) + ".tmp-*"):  # an interrupted write of this scene
+            os.remove(stale)
+        if is_done(path, scene_params(params, ds, scene)):
+            summary.skipped += 1
+        else:
+            todo.append(scene)
+    threads = max(1, (os.cpu_count() or 1) // workers) if workers > 1 else 0
+    jobs = [(folder, s, params, device, threads) for s in todo]
+    bar = tqdm(total=len(jobs), desc=ds.dataset, unit="scene", disable=not progress, dynamic_ncols=True)
+    if workers > 1 and len(jobs) > 1:
+        pool = multiprocessing.get_context("spawn").Pool(min(workers, len(jobs)))
+        results = pool.imap_unordered(_job, jobs)
+    else:
+        pool, results = None, map(_job, jobs)
+    try:
+        for scene, status, message in results:
+            bar.update()
+            if status == "failed":
+                summary.failed += 1
+                tqdm.write(f"FAILED {ds.dataset}/{scene}: {message}")
+                continue
+            summary.computed += 1
+            if status == "unavailable":
+                summary.unavailable += 1
+                tqdm.write(f"unavailable {ds.dataset}/{scene}: {message}")
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.close()
+            pool.join()
+    if plot_dir:
+        from .plot import plot_dataset
+        plot_dataset(folder, select_scenes(ds.scene_names(), scenes, part, of), os.path.join(plot_dir, ds.dataset))
+    summary.seconds = time.time() - t0
+    return summary
+
+
+def discover(root: str = "shards") -> list[str]:
+    """Converted dataset folders under ``root`` (those with a manifest or manifest parts)."""
+    return sorted(d for d in glob.glob(os.path.join(root, "*")) if os.path.isdir(d) and (
+        os.path.exists(os.path.join(d, fmt.MANIFEST_NAME)) or glob.glob(os.path.join(d, "index-part-*-of-*.json"))))
+
+
+def resolve_device(name: str) -> str:
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda: this torch build sees no CUDA device")
+    return name
+
+
+def parse_part(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--part wants I/N, got {text!r}") from None
+    if not 0 <= i < n:
+        raise argparse.ArgumentTypeError(f"--part wants 0 <= I < N, got {text!r}")
+    return i, n
+
+
+def main(argv=None) -> int:
+    d = Params()
+    ap = argparse.ArgumentParser(prog="python -m covisibility.compute", description=__doc__.split("\n")[0])
+    ap.add_argument("folders", nargs="*", help="converted dataset folders (default: every one under ./shards)")
+    ap.add_argument("--scenes", nargs="+", default=None, help="only these scenes (names or comma lists)")
+    ap.add_argument("--workers", type=int, default=1, help="parallel worker processes (scenes)")
+    ap.add_argument("--part", type=parse_part, default=(0, 1), metavar="I/N",
+                    help="the I-th of N disjoint scene partitions (job arrays)")
+    ap.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    ap.add_argument("--resolution", type=int, default=d.resolution, help="working long side, px (no upsampling)")
+    ap.add_argument("--abs-tol-m", type=float, default=d.abs_tol_m)
+    ap.add_argument("--rel-tol", type=float, default=d.rel_tol)
+    ap.add_argument("--temperature-m", type=float, default=d.temperature_m)
+    ap.add_argument("--nonmetric-median-depth-m", type=float, default=d.nonmetric_median_depth_m)
+    ap.add_argument("--plot", metavar="DIR", default=None, help="write a heatmap PNG per scene under DIR/<dataset>/")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    folders = args.folders or discover()
+    if not folders:
+        print("error: no converted datasets given and none under ./shards", file=sys.stderr)
+        return 2
+    params = Params(resolution=args.resolution, abs_tol_m=args.abs_tol_m, rel_tol=args.rel_tol,
+                    temperature_m=args.temperature_m, nonmetric_median_depth_m=args.nonmetric_median_depth_m)
+    scenes = [x for item in args.scenes for x in item.split(",") if x] if args.scenes else None
+    try:
+        device = resolve_device(args.device)
+        if scenes:
+            known = {n for f in folders for n in ShardDataset(f).scene_names()}
+            if set(scenes) - known:
+                raise ValueError(f"no scene named {sorted(set(scenes) - known)} in {folders}")
+        summaries = [run(f, params, scenes=scenes, workers=args.workers, part=args.part[0], of=args.part[1],
+                         device=device, plot_dir=args.plot, progress=not args.no_progress) for f in folders]
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for s in summaries:
+        print(s.line())
+    return 1 if any(s.failed for s in summaries) else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,290 @@
+"""Pairwise covisibility of the frames of one scene, vectorised over pixels and frame pairs (torch).
+
+``C[i, j]`` (row = source i, column = target j) is the fraction of frame i's valid depth pixels
+whose back-projected point (i's z-depth, K, ``world_from_cam``) projects into frame j's image
+``[-0.5, W - 0.5) x [-0.5, H - 0.5)`` (pixel centres at integers), lies in front of j (z > 0), and
+agrees with j's depth at the nearest pixel: ``|z - depth_j| < abs_tol + rel_tol * z`` with z the
+point's z-depth in j. Invalid target pixels hold NaN, so they never agree, and a point hidden behind
+a nearer surface of j fails the same test. The diagonal is set to exactly 1 for frames with valid
+depth (a frame agrees with itself) and is never computed.
+
+How the work stays small: every source frame is cut into square tiles of pixels; each tile gets a
+bounding sphere of its 3D points. A (tile, target) pair is computed only if the sphere reaches the
+inside of the target's frustum (four side planes, z > 0) and the depth band where agreement is
+possible, ``[(dmin - abs)/(1 + rel), (dmax + abs)/(1 - rel)]`` of the target's valid depths. A tile
+whose sphere fails any of these has no point that can pass, so the culling is exact, not a
+heuristic: it never changes a score. Surviving (tile, target) pairs are processed in batches of a
+bounded number of pixel-pairs, so memory is O(N x h x w) for the tiles plus one batch, never
+O(N^2 x h x w).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from datasets.geometry import check_shape, scale_intrinsics
+from datasets.resize import nearest_resize
+
+TILE_PX = 16
+"""Side of the square pixel tiles that are culled together."""
+BATCH_PIXEL_PAIRS = 1 << 18
+"""(source pixel, target frame) pairs per batch: bounds the working memory (~40 B each)."""
+_CULL_MARGIN = 1e-4
+"""Relative slack added to tile spheres so float32 round-off in the pixel test cannot beat the cull."""
+
+
+@dataclass
+class View:
+    """One frame at working resolution.
+
+    depth: (H, W) float32 z-depth in the scene's units, 0 = invalid (invalid/masked pixels already 0),
+        or None when the frame has no depth. K: (3, 3) pinhole for that size, pixel centres at
+        integers. world_from_cam: (4, 4) camera-to-world, OpenCV axes.
+    """
+
+    depth: np.ndarray | None
+    K: np.ndarray
+    world_from_cam: np.ndarray
+
+
+def working_size(width: int, height: int, resolution: int) -> tuple[int, int]:
+    """Long side ``resolution``, short side truncated as MapAnything does; never upsampled."""
+    long_side = max(width, height)
+    if long_side <= resolution:
+        return width, height
+    if width >= height:
+        return resolution, max(1, int(height * resolution / width))
+    return max(1, int(width * resolution / height)), resolution
+
+
+def to_working_resolution(depth: np.ndarray, valid: np.ndarray | None, K: np.ndarray,
+                          world_from_cam: np.ndarray, resolution: int) -> View:
+    """Nearest-resize depth (invalid -> 0) and scale K with the half-pixel-correct rule."""
+    depth = check_shape("depth", np.asarray(depth, dtype=np.float32), (None, None))
+    ok = depth > 0
+    if valid is not None:
+        ok &= check_shape("valid", np.asarray(valid, dtype=bool), depth.shape)
+    depth = np.where(ok, depth, 0).astype(np.float32)
+    h, w = depth.shape
+    nw, nh = working_size(w, h, resolution)
+    if (nw, nh) != (w, h):
+        depth = nearest_resize(depth, nw, nh)
+        K = scale_intrinsics(K, nw / w, nh / h)
+    return View(depth=depth, K=np.asarray(K, dtype=np.float64), world_from_cam=np.asarray(world_from_cam, np.float64))
+
+
+def median_valid_depth(views: list[View]) -> float:
+    """Median of all valid depths of a scene (0 when there are none): its natural length unit."""
+    values = [v.depth[v.depth > 0] for v in views if v.depth is not None]
+    values = np.concatenate(values) if values else np.zeros(0, np.float32)
+    return float(np.median(values)) if values.size else 0.0
+
+
+@dataclass
+class _Tiles:
+    depth: torch.Tensor    # (T, tile, tile) float32 source z-depth, NaN where invalid or padding
+    frame: np.ndarray      # (T,) source frame index
+    origin: np.ndarray     # (T, 2) float64 pixel (u, v) of each tile's top-left pixel
+    centre: np.ndarray     # (T, 3) float64 world sphere centres
+    radius: np.ndarray     # (T,) float64 sphere radii
+
+
+def _tiles(views: list[View], sources: list[int], tile: int, device) -> _Tiles:
+    """Cut each source frame into tiles; bound each tile's points by the sphere around its frustum chunk.
+
+    A tile's points are z * K^-1 (u, v, 1) with (u, v) in the tile's pixel rectangle and z in
+    [zmin, zmax]: a convex set whose 8 vertices (corner pixels at zmin and zmax) bound it.
+    """
+    depths, frames, origins, centres, radii = [], [], [], [], []
+    for i in sources:
+        v = views[i]
+        h, w = v.depth.shape
+        th, tw = -(-h // tile), -(-w // tile)
+        depth = np.full((th * tile, tw * tile), np.nan, np.float32)
+        depth[:h, :w] = np.where(v.depth > 0, v.depth, np.nan)
+        depth = depth.reshape(th, tile, tw, tile).transpose(0, 2, 1, 3).reshape(th * tw, tile, tile)
+        u0, v0 = np.meshgrid(np.arange(tw) * tile, np.arange(th) * tile)
+        origin = np.stack([u0.ravel(), v0.ravel()], 1).astype(np.float64)
+        keep = ~np.isnan(depth).all(axis=(1, 2))
+        depth, origin = depth[keep], origin[keep]
+        if not len(depth):
+            continue
+        flat = depth.reshape(len(depth), -1)
+        z = np.stack([np.nanmin(flat, 1), np.nanmax(flat, 1)], 1).astype(np.float64)       # (T, 2)
+        last_u = np.minimum(origin[:, 0] + tile - 1, w - 1)
+        last_v = np.minimum(origin[:, 1] + tile - 1, h - 1)
+        corners = np.stack([np.stack([cu, cv, np.ones_like(cu)], 1) for cu in (origin[:, 0], last_u)
+                            for cv in (origin[:, 1], last_v)], 1)                        # (T, 4, 3)
+        rays = corners @ (v.world_from_cam[:3, :3] @ np.linalg.inv(v.K)).T
+        pts = (rays[:, None] * z[:, :, None, None]).reshape(len(depth), 8, 3)            # world offsets
+        mid = (pts.min(1) + pts.max(1)) / 2
+        radii.append(np.sqrt(((pts - mid[:, None]) ** 2).sum(-1).max(1)))
+        depths.append(torch.from_numpy(depth))
+        frames.append(np.full(len(depth), i))
+        origins.append(origin)
+        centres.append(mid + v.world_from_cam[:3, 3])
+    if not depths:
+        return _Tiles(torch.zeros((0, tile, tile)), np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0))
+    return _Tiles(torch.cat(depths).to(device), np.concatenate(frames), np.concatenate(origins),
+                  np.concatenate(centres), np.concatenate(radii))
+
+
+def _frustum_normals(K: np.ndarray, w: int, h: int) -> np.ndarray:
+    """(4, 3) unit inward normals (camera frame) of the planes through the centre bounding the image."""
+    fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    n = np.array([[fx, s, cx + 0.5], [-fx, -s, w - 0.5 - cx], [0, fy, cy + 0.5], [0, -fy, h - 0.5 - cy]])
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def _candidate_pairs(tiles: _Tiles, views: list[View], targets: list[int], abs_tol: float, rel_tol: float,
+                     chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+    """(tile index, target frame) pairs whose tile sphere can hold a passing point (exact cull).
+
+    Signed distances of every sphere centre to every target's four side planes and its z-depth come
+    out of one matrix product: columns of ``planes`` are (n_world, -n_world . camera_centre).
+    """
+    nt = len(targets)
+    tg = np.asarray(targets)
+    planes = np.zeros((4, 5, nt))  # (x, y, z, offset) x (4 side planes + the optical axis) x target
+    for k, j in enumerate(targets):
+        T = views[j].world_from_cam
+        h, w = views[j].depth.shape
+        n_world = np.vstack([_frustum_normals(views[j].K, w, h), [0, 0, 1]]) @ T[:3, :3].T  # (5, 3)
+        planes[:3, :, k] = n_world.T
+        planes[3, :, k] = -n_world @ T[:3, 3]
+    planes = planes.reshape(4, 5 * nt)
+    dmin = np.array([views[j].depth[views[j].depth > 0].min() for j in targets], np.float64)
+    dmax = np.array([views[j].depth[views[j].depth > 0].max() for j in targets], np.float64)
+    z_lo = np.maximum((dmin - abs_tol) / (1 + rel_tol), 0.0)
+    z_hi = (dmax + abs_tol) / (1 - rel_tol)
+    # Slack for float32 round-off in the pixel test, relative to the scene's size.
+    slack = _CULL_MARGIN * (dmax.max() + np.abs(tiles.centre).max() + np.abs(planes[3]).max())
+    out_t, out_j = [], []
+    for a in range(0, len(tiles.frame), chunk):
+        cen = tiles.centre[a:a + chunk]
+        r = (tiles.radius[a:a + chunk] * (1 + _CULL_MARGIN) + slack)[:, None]
+        dist = cen @ planes[:3] + planes[3]
+        z = dist[:, 4 * nt:]
+        ok = (z + r > z_lo) & (z - r < z_hi) & (tiles.frame[a:a + chunk, None] != tg[None])
+        for m in range(4):
+            ok &= dist[:, m * nt:(m + 1) * nt] >= -r
+        ti, jj = np.nonzero(ok)
+        out_t.append(ti + a)
+        out_j.append(tg[jj])
+    return np.concatenate(out_t), np.concatenate(out_j)
+
+
+def _count_batch(z, row_terms, col_terms, shift, width: int, height: int, depth_padded, abs_tol, rel_tol):
+    """Passing pixels of each of B (tile, target) pairs that share one target frame.
+
+    Source pixel (u, v) with depth z maps to the target's homogeneous pixel ``q = z * A (u, v, 1) + m``
+    with ``A = K_j R K_i^-1`` and ``m = K_j t`` (R, t: target camera from source camera); q's third
+    component is the point's z-depth in the target.
+
+    z: (B, S, S) source depths, NaN = invalid. row_terms (3, B, S, 1) and col_terms (3, B, 1, S): the
+    parts of ``A (u, v, 1)`` that depend on the row (with the constant column) and on the column.
+    shift: (3, B, 1, 1) = m. depth_padded: the target's (height + 2, width + 2) depth, flattened, with
+    NaN for invalid pixels and a one-pixel NaN border that every point outside the image lands on.
+    """
+    q = [torch.addcmul(shift[k], z, row_terms[k] + col_terms[k]) for k in range(3)]
+    inv = q[2].clamp_min(0).reciprocal_()  # behind the camera: +inf, clamped onto the border
+    # 1.5 = nearest pixel centre (+0.5) in the padded frame (+1); floor of a value >= 0 is its index.
+    col = torch.addcmul(torch.tensor(1.5), q[0], inv).clamp_(0, width + 1).floor_()
+    row = torch.addcmul(torch.tensor(1.5), q[1], inv).clamp_(0, height + 1).floor_()
+    local = torch.add(col, row, alpha=width + 2).nan_to_num_(nan=0.0)  # NaN (no source depth): a corner
+    err = (q[2] - torch.take(depth_padded, local.long())).abs_()
+    return (err < torch.add(torch.tensor(abs_tol), q[2], alpha=rel_tol)).sum((1, 2))
+
+
+def covisibility_matrix(views: list[View], abs_tol: float, rel_tol: float, device="cpu",
+                        tile: int = TILE_PX, batch_pixel_pairs: int = BATCH_PIXEL_PAIRS) -> np.ndarray:
+    """(N, N) float32 covisibility of ``views`` (see the module docstring for the definition).
+
+    abs_tol is in the depth's units; rel_tol is a fraction of the point's depth in the target.
+    Rows and columns of frames without depth are NaN (unknown, not zero). A frame with depth but no
+    valid pixel has a zero row (diagonal included) and a zero column.
+    """
+    if not 0 <= rel_tol < 1 or abs_tol < 0:
+        raise ValueError(f"tolerances must be abs >= 0 and 0 <= rel < 1, got {abs_tol}, {rel_tol}")
+    device = torch.device(device)
+    n = len(views)
+    valid_counts = np.array([int((v.depth > 0).sum()) if v.depth is not None else 0 for v in views])
+    live = [i for i in range(n) if valid_counts[i] > 0]
+
+    counts = torch.zeros(n * n, dtype=torch.int64, device=device)
+    if len(live) > 1:
+        tiles = _tiles(views, live, tile, device)
+        pair_t, pair_j = _candidate_pairs(tiles, views, live, abs_tol, rel_tol)
+        order = np.argsort(pair_j, kind="stable")  # one target per batch: its depth stays in cache
+        pair_t, pair_j = pair_t[order], pair_j[order]
+        pix_from_world, world_from_pix, centre = _camera_tables(views, live)
+        steps = np.arange(tile, dtype=np.float64)
+
+        def to(x, dtype=torch.float32):
+            return torch.from_numpy(np.ascontiguousarray(x)).to(device=device, dtype=dtype)
+
+        per_batch = max(1, batch_pixel_pairs // (tile * tile))
+        starts = np.searchsorted(pair_j, live)
+        ends = np.searchsorted(pair_j, live, side="right")
+        for j, a0, a1 in zip(live, starts, ends):
+            if a0 == a1:
+                continue
+            h, w = views[j].depth.shape
+            padded = np.full((h + 2, w + 2), np.nan, np.float32)
+            padded[1:-1, 1:-1] = np.where(views[j].depth > 0, views[j].depth, np.nan)
+            depth_padded = to(padded.ravel())
+            # Per-pair projection terms for every tile this target sees, converted once.
+            t_all = pair_t[a0:a1]
+            i_all = tiles.frame[t_all]
+            A = pix_from_world[j] @ world_from_pix[i_all]                                  # (B, 3, 3)
+            shift = to(((centre[i_all] - centre[j]) @ pix_from_world[j].T).T[:, :, None, None])
+            cols = to((A[:, :, 0, None] * (tiles.origin[t_all, 0, None] + steps)[:, None, :])
+                      .transpose(1, 0, 2)[:, :, None, :])                                   # (3, B, 1, S)
+            rows = to((A[:, :, 1, None] * (tiles.origin[t_all, 1, None] + steps)[:, None, :] + A[:, :, 2, None])
+                      .transpose(1, 0, 2)[..., None])                                       # (3, B, S, 1)
+            t_dev, dest = to(t_all, torch.int64), to(i_all * n + j, torch.int64)
+            for a in range(0, a1 - a0, per_batch):
+                b = slice(a, a + per_batch)
+                got = _count_batch(torch.index_select(tiles.depth, 0, t_dev[b]), rows[:, b], cols[:, b],
+                                   shift[:, b], w, h, depth_padded, abs_tol, rel_tol)
+                counts.index_add_(0, dest[b], got)
+
+    counts = counts.reshape(n, n).cpu().numpy().astype(np.float64)
+    matrix = counts / np.maximum(valid_counts[:, None], 1)
+    matrix[np.diag_indices(n)] = valid_counts > 0
+    no_depth = np.array([v.depth is None for v in views], bool)
+    matrix[no_depth, :] = np.nan
+    matrix[:, no_depth] = np.nan
+    return matrix.astype(np.float32)
+
+
+def _camera_tables(views: list[View], frames: list[int]):
+    """Per frame: K cam_from_world rotation (pixels from world directions), R K^-1, camera centre."""
+    n = len(views)
+    pix_from_world, world_from_pix, centre = np.zeros((n, 3, 3)), np.zeros((n, 3, 3)), np.zeros((n, 3))
+    for i in frames:
+        R, t = views[i].world_from_cam[:3, :3], views[i].world_from_cam[:3, 3]
+        pix_from_world[i] = views[i].K @ R.T
+        world_from_pix[i] = R @ np.linalg.inv(views[i].K)
+        centre[i] = t
+    return pix_from_world, world_from_pix, centre
+
+
+def tolerance(is_metric: bool, views: list[View], abs_m: float, rel: float, temperature_m: float,
+              nonmetric_median_depth_m: float) -> tuple[float, float]:
+    """(abs_tol in the scene's depth units, rel_tol) for a scene.
+
+    The absolute part is MapAnything's ``abs + ln(2) * temperature`` metres. In a non-metric scene
+    metres mean nothing, so the scene is read as if its median valid depth were
+    ``nonmetric_median_depth_m`` metres: the absolute part becomes a fraction of that median, and
+    scaling the whole scene by any factor scales every depth, the median and the tolerance alike
+    (the matrix does not change).
+    """
+    abs_tol = abs_m + math.log(2.0) * temperature_m
+    if not is_metric:
+        abs_tol *= median_valid_depth(views) / nonmetric_median_depth_m
+    return abs_tol, rel

@@ -1,0 +1,43 @@
+"""Generated camera rigs with known covisibility structure (tests, benchmark, demo).
+
+``orbit_out_views`` reproduces the scene the public implementation was measured on: cameras on a
+small circle in the analytic room looking outward, heading 360 deg * i / N, a few degrees of pitch
+and centimetres of jitter, so neighbours overlap strongly and views i and i + N/2 face opposite
+walls.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from datasets.synthetic import AnalyticScene, default_K, look_at
+
+from .core import View
+
+
+def orbit_out_poses(n: int, radius_m: float = 1.2, pitch_deg: float = 6.0, jitter_m: float = 0.02,
+                    seed: int = 0) -> list[np.ndarray]:
+    """``n`` world_from_cam poses (OpenCV axes) on a circle of ``radius_m`` looking outward."""
+    rng = np.random.default_rng(seed)
+    poses = []
+    for i in range(n):
+        a = 2 * np.pi * i / n
+        heading = np.array([np.sin(a), 0.0, np.cos(a)])
+        pitch = np.deg2rad(pitch_deg) * np.sin(3 * a)
+        centre = radius_m * heading + np.array([0.0, 0.3, 0.0]) + rng.normal(0, jitter_m, 3)
+        direction = heading * np.cos(pitch) + np.array([0.0, np.sin(pitch), 0.0])
+        poses.append(look_at(centre, centre + direction))
+    return poses
+
+
+def orbit_out_views(n: int, width: int, height: int, scale: float = 1.0, seed: int = 0) -> list[View]:
+    """Render ``n`` orbit-out views of the analytic room (scaled by ``scale``) as working views."""
+    scene = AnalyticScene.room(scale=scale)
+    K = default_K(width, height, fov_degrees=65.0)
+    views = []
+    for T in orbit_out_poses(n, seed=seed):
+        T = T.copy()
+        T[:3, 3] *= scale
+        _, depth = scene.render(K, T, width, height)
+        views.append(View(depth=depth.astype(np.float32), K=K, world_from_cam=T))
+    return views
