@@ -1,0 +1,58 @@
+"""AdamW with per-module learning rates and the code's warmup + half-cycle cosine schedule.
+
+Groups (``train_params.submodule_configs`` in the code, keyed by name prefix): the image encoder
+(``encoder.``) gets ``encoder_lr`` / ``encoder_min_lr``, everything else ``lr`` / ``min_lr``. Biases
+and 1-D parameters (norms, LayerScale, tokens) get no weight decay (the timm rule the code uses).
+A learning rate of 0 freezes its group. The schedule is a pure function of the step, so resuming
+needs only the step number.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from .config import TrainConfig
+
+
+def param_groups(model: nn.Module, cfg: TrainConfig) -> list[dict]:
+    groups: dict[tuple[str, bool], dict] = {}
+    for name, param in model.named_parameters():
+        is_encoder = name.startswith("encoder.")
+        base, floor = (cfg.encoder_lr, cfg.encoder_min_lr) if is_encoder else (cfg.lr, cfg.min_lr)
+        if base == 0:
+            param.requires_grad_(False)
+            continue
+        no_decay = param.ndim <= 1 or name.endswith(".bias")
+        key = ("encoder" if is_encoder else "rest", no_decay)
+        if key not in groups:
+            groups[key] = {"name": f"{key[0]}{'_no_decay' if no_decay else ''}", "params": [],
+                           "base_lr": base, "min_lr": floor, "lr": base,
+                           "weight_decay": 0.0 if no_decay else cfg.weight_decay}
+        groups[key]["params"].append(param)
+    return list(groups.values())
+
+
+def build_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
+    return torch.optim.AdamW(param_groups(model, cfg), betas=tuple(cfg.betas))
+
+
+def lr_at(step: int, base: float, floor: float, warmup: int, total: int) -> float:
+    """Linear warmup over ``warmup`` steps, then a half cosine from ``base`` to ``floor`` at ``total``.
+
+    The code warms up from exactly 0; this uses (step + 1) / warmup so the first step already learns.
+    """
+    if step < warmup:
+        return base * (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return floor + (base - floor) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def set_lrs(optimizer: torch.optim.Optimizer, step: int, cfg: TrainConfig) -> dict[str, float]:
+    out = {}
+    for group in optimizer.param_groups:
+        group["lr"] = lr_at(step, group["base_lr"], group["min_lr"], cfg.warmup_steps, cfg.steps)
+        out[group["name"]] = group["lr"]
+    return out

@@ -1,0 +1,295 @@
+"""Train the MapAnything-style model on converted shards.
+
+    torchrun training/train.py                          # default config, every dataset under ./shards
+    torchrun --nproc_per_node 8 training/train.py --config v1_1 --shards shards/blendedmvs shards/mpsd
+    python training/train.py --config tiny --shards shards/blendedmvs --steps 5 --out runs/demo
+    python training/train.py --config tiny --set train.lr=5e-4 --set dropout.overall_prob=1
+
+One process without torchrun; DDP with torchrun (gloo on CPU, nccl on GPU). Logs go to stdout
+(tqdm) and to ``<out>/metrics.jsonl`` (one JSON line per logged step; ``python -m training.plot``
+draws it). ``<out>/checkpoint-last.pt`` is written atomically every ``train.checkpoint_every`` steps
+and at the end; a rerun with the same ``--out`` resumes from it exactly. A non-finite loss (or one
+above ``train.max_loss``) stops the run before the update, leaving the last checkpoint as it was.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+if __package__ in (None, ""):  # run as a script (torchrun training/train.py): make the repo importable
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from datasets.augment import Photometric
+from datasets.manifest import part_files
+from datasets.multiview import DynamicBatchSampler, LoaderConfig, MultiViewDataset
+from datasets.reader import ShardDataset
+from datasets.views import collate_views
+from training import checkpoint
+from training.config import DEFAULT_CONFIG, Config, apply_overrides, get_config
+from training.inputs import build_inputs, sample_training_masks
+from training.losses import compute_loss
+from training.model import build_model
+from training.optim import build_optimizer, set_lrs
+
+
+class LossDiverged(RuntimeError):
+    pass
+
+
+def find_datasets(paths) -> list[str]:
+    """Dataset folders (holding ``index.json`` or part manifests) among ``paths`` and their children."""
+    is_dataset = lambda p: os.path.exists(os.path.join(p, "index.json")) or bool(part_files(p))  # noqa: E731
+    found = []
+    for path in paths:
+        if is_dataset(path):
+            found.append(path)
+        elif os.path.isdir(path):
+            found += [os.path.join(path, d) for d in sorted(os.listdir(path)) if is_dataset(os.path.join(path, d))]
+    if not found:
+        raise FileNotFoundError(f"no converted dataset (index.json) in or under {list(paths)}")
+    return found
+
+
+def to_device(views: list[dict], device: torch.device) -> list[dict]:
+    return [{k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in view.items()}
+            for view in views]
+
+
+class Distributed:
+    """Rank, world size and device; DDP when started by torchrun (WORLD_SIZE > 1)."""
+
+    def __init__(self):
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        if torch.cuda.is_available():
+            self.device = torch.device("cuda", local)
+            torch.cuda.set_device(self.device)
+        else:
+            self.device = torch.device("cpu")
+        if self.world > 1 and not dist.is_initialized():
+            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def all_mean(self, values: torch.Tensor) -> torch.Tensor:
+        if self.world > 1:
+            values = values.clone()
+            dist.all_reduce(values)
+            values /= self.world
+        return values
+
+    def gather(self, obj) -> list:
+        if self.world == 1:
+            return [obj]
+        out = [None] * self.world
+        dist.all_gather_object(out, obj)
+        return out
+
+    def barrier(self):
+        if self.world > 1:
+            dist.barrier()
+
+
+class Trainer:
+    """Model, optimiser and dropout generator; ``step(views)`` does one update and returns the loss."""
+
+    def __init__(self, cfg: Config, env: Distributed):
+        self.cfg, self.env = cfg, env
+        torch.manual_seed(cfg.train.seed)  # identical initial weights on every rank
+        self.model = build_model(cfg.model).to(env.device)
+        if env.device.type == "cuda" and cfg.train.amp:
+            self.model.amp_dtype = torch.bfloat16
+            torch.backends.cuda.matmul.allow_tf32 = True
+        self.optimizer = build_optimizer(self.model, cfg.train)
+        self.generator = torch.Generator().manual_seed(cfg.train.seed + env.rank)
+        self.step_count = 0
+        self.module = self.model
+        if env.world > 1:
+            ids = [env.device.index] if env.device.type == "cuda" else None
+            self.module = torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids,
+                                                                    find_unused_parameters=True)
+
+    def state(self) -> dict:
+        return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "step": self.step_count, "config": self.cfg.to_dict(),
+                "rng": self.env.gather(self.generator.get_state())}
+
+    def load(self, state: dict) -> None:
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.step_count = int(state["step"])
+        rng = state["rng"]
+        if len(rng) == self.env.world:
+            self.generator.set_state(rng[self.env.rank])
+        else:  # another world size: the data position is still exact, the dropout draws are not
+            self.generator.manual_seed(self.cfg.train.seed + self.env.rank + 1_000_003 * self.step_count)
+
+    def step(self, views: list[dict]) -> tuple[float, dict[str, float], float]:
+        """One update on a batch (already on the device); returns (loss, terms, grad norm), all ranks' mean."""
+        cfg = self.cfg
+        self.model.train()
+        lrs = set_lrs(self.optimizer, self.step_count, cfg.train)
+        is_metric = torch.stack([v["is_metric"] for v in views]).cpu()
+        has_depth = torch.stack([v["has_depth"] for v in views]).cpu()
+        masks = sample_training_masks(cfg.dropout, is_metric, has_depth, self.generator)
+        inputs = build_inputs(views, masks, self.generator)
+        out = self.module(views, inputs)
+        loss, terms = compute_loss(out, views, cfg.loss)
+        names = sorted(terms)
+        stats = self.env.all_mean(torch.stack([loss.detach()] + [terms[k].detach() for k in names]).float().cpu())
+        mean_loss = float(stats[0])
+        if not (mean_loss == mean_loss and abs(mean_loss) != float("inf")) or mean_loss > cfg.train.max_loss:
+            raise LossDiverged(f"loss {mean_loss} at step {self.step_count + 1} (terms: "
+                               f"{dict(zip(names, stats[1:].tolist()))}); stopped before the update")
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.train.grad_clip))
+        if grad_norm != grad_norm or grad_norm == float("inf"):
+            raise LossDiverged(f"non-finite gradient norm at step {self.step_count + 1}; stopped before the update")
+        self.optimizer.step()
+        self.step_count += 1
+        self.last_lrs = lrs
+        return mean_loss, dict(zip(names, stats[1:].tolist())), grad_norm
+
+
+def build_loader(cfg: Config, env: Distributed, folders: list[str]):
+    """The loader's multi-view dataset over ``folders`` (each dataset's virtual length = its frames in the
+    split), one fixed resolution and view count, and a function giving the batches from a global step."""
+    t = cfg.train
+    lcfg = LoaderConfig(num_views=(t.views, t.views), resolutions=[(t.width, t.height)],
+                        augment=Photometric() if t.augment else None, split=t.split, seed=t.seed)
+    parts = []
+    for folder in folders:
+        shards = ShardDataset(folder)
+        frames = sum(s.frame_count for s in shards.scenes() if t.split is None or s.split == t.split)
+        if frames:
+            parts.append((folder, t.samples_per_dataset or frames))
+    if not parts:
+        raise ValueError(f"no scenes in split {t.split!r} in {folders} (use --set train.split=none for all)")
+    dataset = MultiViewDataset(parts, lcfg)
+    per_batch = t.views * t.scenes_per_batch
+    sampler = DynamicBatchSampler(len(dataset), lcfg, per_batch, rank=env.rank, world_size=env.world, seed=t.seed)
+    steps_per_epoch = len(sampler)
+    if steps_per_epoch == 0:
+        raise ValueError(f"{len(dataset)} samples give no batch of {t.scenes_per_batch} per rank "
+                         f"with {env.world} ranks; lower train.scenes_per_batch")
+    loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, collate_fn=collate_views,
+                                         num_workers=t.workers, pin_memory=env.device.type == "cuda")
+
+    def batches(start_step: int):
+        """Batches from global step ``start_step`` on; the position is (epoch, step in epoch) of the step."""
+        step = start_step
+        while True:
+            epoch, within = divmod(step, steps_per_epoch)
+            sampler.set_epoch(epoch, within)
+            for views in loader:
+                yield views
+                step += 1
+
+    return batches, steps_per_epoch
+
+
+def train(cfg: Config, on_step=None) -> list[float]:
+    """Run (or resume) training as configured; returns the losses of the steps this call ran."""
+    env = Distributed()
+    t = cfg.train
+    os.makedirs(t.out, exist_ok=True)
+    folders = find_datasets(t.shards)
+    trainer = Trainer(cfg, env)
+    last = os.path.join(t.out, checkpoint.LAST)
+    if os.path.exists(last):
+        trainer.load(checkpoint.load(last))
+    batches, steps_per_epoch = build_loader(cfg, env, folders)
+    log = open(os.path.join(t.out, "metrics.jsonl"), "a") if env.main else None
+    bar = tqdm(total=t.steps, initial=trainer.step_count, disable=not env.main, desc="train", file=sys.stderr)
+    if env.main:
+        tqdm.write(f"config {cfg.name}: datasets {folders}, {steps_per_epoch} steps/epoch/rank, "
+                   f"{env.world} process(es) on {env.device}, from step {trainer.step_count}")
+    losses = []
+    started = time.time()
+    try:
+        for views in batches(trainer.step_count):
+            if trainer.step_count >= t.steps:
+                break
+            names = [f"{v['dataset'][b]}/{v['scene'][b]}/{v['frame'][b]}" for b in range(len(views[0]['scene']))
+                     for v in views]
+            try:
+                loss, terms, grad_norm = trainer.step(to_device(views, env.device))
+            except LossDiverged as exc:
+                raise LossDiverged(f"{exc}; last good checkpoint: {last if os.path.exists(last) else 'none yet'}") from None
+            losses.append(loss)
+            step = trainer.step_count
+            samples = env.gather(names)
+            if env.main and (step % t.log_every == 0 or step == t.steps):
+                record = {"step": step, "loss": loss, "terms": terms, "grad_norm": grad_norm, "lr": trainer.last_lrs,
+                          "elapsed_s": round(time.time() - started, 3), "samples": samples}
+                log.write(json.dumps(record) + "\n")
+                log.flush()
+                tqdm.write(f"step {step} loss {loss:.4f}")
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss:.4f}")
+            if step % t.checkpoint_every == 0 or step == t.steps:
+                state = trainer.state()
+                if env.main:
+                    checkpoint.save_atomic(state, last)
+                env.barrier()
+            if on_step is not None:
+                on_step(step, loss)
+    finally:
+        bar.close()
+        if log is not None:
+            log.close()
+    return losses
+
+
+def parse_args(argv=None) -> Config:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default=DEFAULT_CONFIG, help=f"named config (default {DEFAULT_CONFIG})")
+    p.add_argument("--shards", nargs="+", help="dataset folders or folders of them (default ./shards)")
+    p.add_argument("--steps", type=int, help="total optimisation steps")
+    p.add_argument("--out", help="run folder: metrics.jsonl, checkpoints (resumed when present)")
+    p.add_argument("--views", type=int, help="views per scene")
+    p.add_argument("--encoder-weights", help="local DINOv2 state_dict (.pth) for the image encoder")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override any config value, e.g. train.lr=1e-4 (repeatable)")
+    a = p.parse_args(argv)
+    cfg = get_config(a.config)
+    apply_overrides(cfg, a.set)
+    for key, value in (("shards", tuple(a.shards) if a.shards else None), ("steps", a.steps), ("out", a.out),
+                       ("views", a.views)):
+        if value is not None:
+            setattr(cfg.train, key, value)
+    if a.encoder_weights:
+        cfg.model.encoder_weights = a.encoder_weights
+    return cfg
+
+
+def main(argv=None) -> int:
+    cfg = parse_args(argv)
+    try:
+        losses = train(cfg)
+    except LossDiverged as exc:
+        print(f"training stopped: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+    if losses:
+        print(f"final loss {losses[-1]:.4f} after {len(losses)} step(s) this run")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
