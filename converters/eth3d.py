@@ -21,7 +21,8 @@ from the image's own calibration camera (any size, portrait cameras included; no
 inf / NaN / non-positive depth -> 0 (invalid); photo and depth are undistorted together through one
 map to the PINHOLE camera of ``dslr_calibration_undistorted`` (its size and focal; cx, cy shifted
 by COLMAP's -0.5), the photo bilinear, the depth nearest-neighbour (every output depth is an input
-value; z is unchanged since undistortion keeps the camera frame). Without an undistorted model
+value; z is unchanged since undistortion keeps the camera frame), dropping pixels whose ray falls
+between source pixels on two sides of a depth edge (``camera.remap_depth``). Without an undistorted model
 the target is the distorted camera's own focal and principal point at its size. A photo whose
 EXIF Orientation says its stored pixels are rotated (portrait shots) is turned upright with depth,
 K and pose following exactly (``converters.orientation``).
@@ -119,12 +120,12 @@ class ETH3DConverter(Converter):
             maps_cache[cache_key] = camera.undistortion_maps(model, target.pinhole_K(), target.width, target.height)
         maps = maps_cache[cache_key]
         rgb = camera.remap_image(rgb, maps)
-        depth = camera.remap_nearest(depth, maps, fill=0)
+        depth = camera.remap_depth(depth, maps)
         K, world_from_cam = maps.K, invert_rigid(im.cam_from_world)
         transforms = [{"op": "invert", "from": "cam_from_world", "file": f"{DISTORTED_MODEL}/images.txt"},
                       {"op": "invalid", "what": "depth", "values": "inf, NaN, <= 0", "to": 0},
                       {"op": "undistort", "model": getattr(model, "model_name", None) or type(model).__name__,
-                       "to": [target.width, target.height], "image": "bilinear", "depth": "nearest"}]
+                       "to": [target.width, target.height], "image": "bilinear", "depth": "nearest, edge pixels dropped"}]
         if turns:
             K, world_from_cam = orientation.rotate_camera(K, world_from_cam, target.width, target.height, turns)
             rgb, depth = orientation.rotate_array(rgb, turns), orientation.rotate_array(depth, turns)

@@ -57,3 +57,20 @@ def test_undistorted_depth_matches_the_pinhole_render():
     assert ok.mean() > 0.9
     rel = np.abs(depth[ok] - z_true[ok]) / z_true[ok]
     assert np.median(rel) < 0.01
+
+
+def test_remap_depth_drops_edges_and_keeps_slanted_planes():
+    src = camera.Pinhole(40, 30, 30.0, 30.0, 19.5, 14.5)
+    K = np.array([[30.0, 0, 19.2], [0, 30.0, 14.1], [0, 0, 1]])  # a sub-pixel shift: rays fall between pixels
+    maps = camera.undistortion_maps(src, K, 40, 30)
+    u, v = np.meshgrid(np.arange(40.0), np.arange(30.0))
+    plane = 1.0 / (0.2 + 0.004 * u + 0.002 * v)  # a slanted plane: 1/z affine in pixels
+    out = camera.remap_depth(plane.astype(np.float32), maps)
+    assert (out[1:-1, 1:-1] > 0).all()
+    assert np.isin(out[out > 0], plane.astype(np.float32)).all()  # never interpolated
+    step = np.where(u < 20, 2.0, 10.0).astype(np.float32)  # an occlusion edge
+    out = camera.remap_depth(step, maps)
+    assert (out[:, 19] == 0).all() and (out[:, 17] == 2.0).all() and (out[:, 22] == 10.0).all()
+    holes = step.copy()
+    holes[10, 10] = 0
+    assert camera.remap_depth(holes, maps)[10, 10] == 0 and camera.remap_depth(holes, maps)[10, 11] == 0

@@ -14,15 +14,17 @@ from .harness import ConverterTestCase, convert
 class TestETH3D(ConverterTestCase):
     converter_class = ETH3DConverter
     # Undistortion resamples depth by nearest neighbour: each output pixel takes the depth of the
-    # source pixel under its ray, up to half a source pixel away, which on slanted surfaces and at
-    # occlusion edges differs from the exact depth under the output pixel centre.
+    # source pixel under its ray, up to half a source pixel away, which on slanted surfaces differs
+    # from the exact depth under the output pixel centre.
     depth_rtol = 1e-2
     depth_p95_rtol = 6e-2
-    # The fake's +inf band (no laser measurement) removes 3 of 64 source columns from the valid set.
-    min_valid_fraction = 0.85
-    # Same cause: a pixel near an occlusion edge can take the other surface's depth; p99 of
-    # 400 samples lands on such pixels.
-    reprojection_px = 1.5
+    # The fake's +inf band (no laser measurement) removes 3 of 64 source columns, and pixels on
+    # depth edges and creases are dropped (camera.remap_depth): at 64x48 each costs ~2 of 64 px a row.
+    min_valid_fraction = 0.75
+    # Nearest-neighbour sampling (the spec for ETH3D depth) misplaces a depth by up to half a source
+    # pixel in each axis (0.71 px); measured p99 0.51 px. Edge pixels, which reached 1.5 px and
+    # more as flying points, are dropped instead (camera.remap_depth).
+    reprojection_px = 0.75
 
     def write_fake_raw(self, root):
         return fake.write(root, n_scenes=2, n_frames=3)
@@ -54,7 +56,7 @@ class TestETH3D(ConverterTestCase):
                 col = np.rint(self._source_columns(converted, st.name, f))
                 band = (col >= fake.INF_COLUMNS[0]) & (col < fake.INF_COLUMNS[1])
                 assert band.sum() > 20 and not f.valid[band].any(), f"{ft.name}: inf band must be invalid"
-                assert f.valid[~band].mean() > 0.95
+                assert f.valid[~band].mean() > 0.8  # only depth-edge pixels are dropped (many at 64x48)
 
     def test_image_size_from_calibration(self, converted):
         # The fake's sizes are not ETH3D's 6048x4032; the undistorted size is the PINHOLE calibration's.
