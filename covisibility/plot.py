@@ -23,8 +23,7 @@ def heatmap(result: covis.SceneCovisibility, path: str) -> None:
     size = min(12.0, 3.0 + 0.15 * n)
     fig, ax = plt.subplots(figsize=(size + 1.2, size))
     if result.available:
-        cmap = matplotlib.colormaps["viridis"].copy()
-        cmap.set_bad("0.6")
+        cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.6")
         im = ax.imshow(np.ma.masked_invalid(result.matrix), cmap=cmap, vmin=0, vmax=1, interpolation="nearest")
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label="fraction of source pixels seen by target")
         if n <= MAX_TICK_LABELS:

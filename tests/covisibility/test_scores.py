@@ -45,6 +45,17 @@ def test_cameras_facing_away_score_zero(tmp_path):
     np.testing.assert_array_equal(m, np.eye(2, dtype=np.float32))
 
 
+def test_points_behind_the_target_never_count():
+    # Two cameras facing each other in a 10 cm corridor: points just behind one camera project
+    # into its image through a negative z, where its depth is a few cm, within the metric
+    # tolerance. Only the in-front test rejects them (the per-pair reference has it explicitly).
+    scene = AnalyticScene(boxes=[Box((-0.05, -0.05, -0.05), (0.05, 0.05, 1.0), inside=True)])
+    frames = [render_frame(scene, pose([0, 0, 0]), "a"), render_frame(scene, pose([0, 0, 0.2], 180), "b")]
+    views = [View(f.depth, f.K, f.world_from_cam) for f in frames]
+    fast, ref = covisibility_matrix(views, ABS_M, 0.005), covisibility_matrix_per_pair(views, ABS_M, 0.005)
+    np.testing.assert_allclose(fast, ref, atol=1.5 / (W * H))
+
+
 def test_half_field_of_view_translation_over_a_plane(tmp_path):
     # The footprint on the wall moves by half the image width: exactly half of each view is shared.
     K = default_K(W, H)
