@@ -44,7 +44,9 @@ def converter_class(name: str):
 
 
 def fake_datasets() -> list[str]:
-    return sorted(m.name for m in pkgutil.iter_modules(converters.fakes.__path__) if m.name != "truth")
+    """Datasets with both a converter module and a fake raw-tree writer (helpers like truth are not)."""
+    converter_modules = {m.name for m in pkgutil.iter_modules(converters.__path__)}
+    return sorted(m.name for m in pkgutil.iter_modules(converters.fakes.__path__) if m.name in converter_modules)
 
 
 def raw_tar_copy(raw: str, dest: str) -> float:
