@@ -96,9 +96,7 @@ def is_done(path: str, wanted: dict) -> bool:
 
 def _job(job) -> tuple[str, str, str]:
     """Worker: compute and write one scene. Returns (scene, status or 'failed', message)."""
-    folder, scene, params, device, threads = job
-    if threads:
-        torch.set_num_threads(threads)
+    folder, scene, params, device = job
     ds = ShardDataset(folder)
     path = covis.scene_path(folder, ds.manifest["scenes"][scene]["key"], ds.manifest)
     try:
@@ -146,8 +144,7 @@ def run(folder: str, params: Params = Params(), scenes: list[str] | None = None,
             summary.skipped += 1
         else:
             todo.append(scene)
-    threads = max(1, (os.cpu_count() or 1) // workers) if workers > 1 else 0
-    jobs = [(folder, s, params, device, threads) for s in todo]
+    jobs = [(folder, s, params, device) for s in todo]
     bar = tqdm(total=len(jobs), desc=ds.dataset, unit="scene", disable=not progress, dynamic_ncols=True)
     if workers > 1 and len(jobs) > 1:
         pool = multiprocessing.get_context("spawn").Pool(min(workers, len(jobs)))

@@ -13,9 +13,13 @@ bounding sphere of its 3D points. A (tile, target) pair is computed only if the 
 inside of the target's frustum (four side planes, z > 0) and the depth band where agreement is
 possible, ``[(dmin - abs)/(1 + rel), (dmax + abs)/(1 - rel)]`` of the target's valid depths. A tile
 whose sphere fails any of these has no point that can pass, so the culling is exact, not a
-heuristic: it never changes a score. Surviving (tile, target) pairs are processed in batches of a
-bounded number of pixel-pairs, so memory is O(N x h x w) for the tiles plus one batch, never
-O(N^2 x h x w).
+heuristic: it never changes a score. Targets are visited one at a time (its depth map stays in
+cache) and the tiles it may see are scored in batches of a bounded number of pixel-pairs, so memory
+is O(N x h x w) for the tiles plus one batch, never O(N^2 x h x w).
+
+Precision: cameras are composed in float64 into one 3x3 + 3 map per (source, target) pair, the
+per-pixel work is float32; against the float64 per-pair reference (``covisibility.reference``)
+scores differ by at most a pixel of round-off at a boundary.
 """
 
 from __future__ import annotations
@@ -140,42 +144,23 @@ def _frustum_normals(K: np.ndarray, w: int, h: int) -> np.ndarray:
     return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
-def _candidate_pairs(tiles: _Tiles, views: list[View], targets: list[int], abs_tol: float, rel_tol: float,
-                     chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
-    """(tile index, target frame) pairs whose tile sphere can hold a passing point (exact cull).
+def _tiles_seen_by(tiles: _Tiles, view: View, j: int, abs_tol: float, rel_tol: float, slack: float) -> np.ndarray:
+    """Indices of the tiles (of other frames) whose sphere can hold a point passing in target ``j``.
 
-    Signed distances of every sphere centre to every target's four side planes and its z-depth come
-    out of one matrix product: columns of ``planes`` are (n_world, -n_world . camera_centre).
+    Exact cull: a sphere entirely outside one of the four planes bounding the image, or outside
+    the depth band where agreement with any of j's depths is possible, holds no passing point.
     """
-    nt = len(targets)
-    tg = np.asarray(targets)
-    planes = np.zeros((4, 5, nt))  # (x, y, z, offset) x (4 side planes + the optical axis) x target
-    for k, j in enumerate(targets):
-        T = views[j].world_from_cam
-        h, w = views[j].depth.shape
-        n_world = np.vstack([_frustum_normals(views[j].K, w, h), [0, 0, 1]]) @ T[:3, :3].T  # (5, 3)
-        planes[:3, :, k] = n_world.T
-        planes[3, :, k] = -n_world @ T[:3, 3]
-    planes = planes.reshape(4, 5 * nt)
-    dmin = np.array([views[j].depth[views[j].depth > 0].min() for j in targets], np.float64)
-    dmax = np.array([views[j].depth[views[j].depth > 0].max() for j in targets], np.float64)
-    z_lo = np.maximum((dmin - abs_tol) / (1 + rel_tol), 0.0)
-    z_hi = (dmax + abs_tol) / (1 - rel_tol)
-    # Slack for float32 round-off in the pixel test, relative to the scene's size.
-    slack = _CULL_MARGIN * (dmax.max() + np.abs(tiles.centre).max() + np.abs(planes[3]).max())
-    out_t, out_j = [], []
-    for a in range(0, len(tiles.frame), chunk):
-        cen = tiles.centre[a:a + chunk]
-        r = (tiles.radius[a:a + chunk] * (1 + _CULL_MARGIN) + slack)[:, None]
-        dist = cen @ planes[:3] + planes[3]
-        z = dist[:, 4 * nt:]
-        ok = (z + r > z_lo) & (z - r < z_hi) & (tiles.frame[a:a + chunk, None] != tg[None])
-        for m in range(4):
-            ok &= dist[:, m * nt:(m + 1) * nt] >= -r
-        ti, jj = np.nonzero(ok)
-        out_t.append(ti + a)
-        out_j.append(tg[jj])
-    return np.concatenate(out_t), np.concatenate(out_j)
+    T = view.world_from_cam
+    h, w = view.depth.shape
+    normals = np.vstack([_frustum_normals(view.K, w, h), [0, 0, 1]]) @ T[:3, :3].T   # (5, 3) world
+    dist = tiles.centre @ normals.T - normals @ T[:3, 3]                              # (T, 5)
+    r = tiles.radius * (1 + _CULL_MARGIN) + slack
+    valid = view.depth[view.depth > 0]
+    z_lo = max((float(valid.min()) - abs_tol) / (1 + rel_tol), 0.0)
+    z_hi = (float(valid.max()) + abs_tol) / (1 - rel_tol)
+    ok = (dist[:, 4] + r > z_lo) & (dist[:, 4] - r < z_hi) & (tiles.frame != j)
+    ok &= (dist[:, :4] >= -r[:, None]).all(1)
+    return np.nonzero(ok)[0]
 
 
 def _count_batch(z, row_terms, col_terms, shift, width: int, height: int, depth_padded, abs_tol, rel_tol):
@@ -201,16 +186,31 @@ def _count_batch(z, row_terms, col_terms, shift, width: int, height: int, depth_
 
 
 def covisibility_matrix(views: list[View], abs_tol: float, rel_tol: float, device="cpu",
-                        tile: int = TILE_PX, batch_pixel_pairs: int = BATCH_PIXEL_PAIRS) -> np.ndarray:
+                        tile: int = TILE_PX, batch_pixel_pairs: int = BATCH_PIXEL_PAIRS,
+                        cpu_threads: int | None = 1) -> np.ndarray:
     """(N, N) float32 covisibility of ``views`` (see the module docstring for the definition).
 
     abs_tol is in the depth's units; rel_tol is a fraction of the point's depth in the target.
     Rows and columns of frames without depth are NaN (unknown, not zero). A frame with depth but no
     valid pixel has a zero row (diagonal included) and a zero column.
+
+    cpu_threads: torch intra-op threads while scoring (restored after; None keeps torch's setting).
+    One is the default because the batches are small: on a shared or busy machine two threads
+    measured 5-10x slower than one (every op waits for the slower core); run scenes in parallel
+    processes instead (``--workers``).
     """
+    previous = torch.get_num_threads()
+    if cpu_threads:
+        torch.set_num_threads(cpu_threads)
+    try:
+        return _covisibility_matrix(views, abs_tol, rel_tol, torch.device(device), tile, batch_pixel_pairs)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _covisibility_matrix(views, abs_tol, rel_tol, device, tile, batch_pixel_pairs) -> np.ndarray:
     if not 0 <= rel_tol < 1 or abs_tol < 0:
         raise ValueError(f"tolerances must be abs >= 0 and 0 <= rel < 1, got {abs_tol}, {rel_tol}")
-    device = torch.device(device)
     n = len(views)
     valid_counts = np.array([int((v.depth > 0).sum()) if v.depth is not None else 0 for v in views])
     live = [i for i in range(n) if valid_counts[i] > 0]
@@ -218,27 +218,25 @@ def covisibility_matrix(views: list[View], abs_tol: float, rel_tol: float, devic
     counts = torch.zeros(n * n, dtype=torch.int64, device=device)
     if len(live) > 1:
         tiles = _tiles(views, live, tile, device)
-        pair_t, pair_j = _candidate_pairs(tiles, views, live, abs_tol, rel_tol)
-        order = np.argsort(pair_j, kind="stable")  # one target per batch: its depth stays in cache
-        pair_t, pair_j = pair_t[order], pair_j[order]
         pix_from_world, world_from_pix, centre = _camera_tables(views, live)
         steps = np.arange(tile, dtype=np.float64)
+        # Slack for float32 round-off in the pixel test, relative to the scene's size.
+        slack = _CULL_MARGIN * (max(float(views[j].depth.max()) for j in live) + np.abs(centre).max()
+                                + np.abs(tiles.centre).max())
 
         def to(x, dtype=torch.float32):
             return torch.from_numpy(np.ascontiguousarray(x)).to(device=device, dtype=dtype)
 
         per_batch = max(1, batch_pixel_pairs // (tile * tile))
-        starts = np.searchsorted(pair_j, live)
-        ends = np.searchsorted(pair_j, live, side="right")
-        for j, a0, a1 in zip(live, starts, ends):
-            if a0 == a1:
+        for j in live:  # one target at a time: its depth stays in cache, memory stays O(tiles)
+            t_all = _tiles_seen_by(tiles, views[j], j, abs_tol, rel_tol, slack)
+            if not len(t_all):
                 continue
             h, w = views[j].depth.shape
             padded = np.full((h + 2, w + 2), np.nan, np.float32)
             padded[1:-1, 1:-1] = np.where(views[j].depth > 0, views[j].depth, np.nan)
             depth_padded = to(padded.ravel())
             # Per-pair projection terms for every tile this target sees, converted once.
-            t_all = pair_t[a0:a1]
             i_all = tiles.frame[t_all]
             A = pix_from_world[j] @ world_from_pix[i_all]                                  # (B, 3, 3)
             shift = to(((centre[i_all] - centre[j]) @ pix_from_world[j].T).T[:, :, None, None])
@@ -247,7 +245,7 @@ def covisibility_matrix(views: list[View], abs_tol: float, rel_tol: float, devic
             rows = to((A[:, :, 1, None] * (tiles.origin[t_all, 1, None] + steps)[:, None, :] + A[:, :, 2, None])
                       .transpose(1, 0, 2)[..., None])                                       # (3, B, S, 1)
             t_dev, dest = to(t_all, torch.int64), to(i_all * n + j, torch.int64)
-            for a in range(0, a1 - a0, per_batch):
+            for a in range(0, len(t_all), per_batch):
                 b = slice(a, a + per_batch)
                 got = _count_batch(torch.index_select(tiles.depth, 0, t_dev[b]), rows[:, b], cols[:, b],
                                    shift[:, b], w, h, depth_padded, abs_tol, rel_tol)
