@@ -97,11 +97,11 @@ class AlternatingTransformer(nn.Module):
         x = self.proj_in(tokens)
         V, B, L, C = x.shape
         x = torch.cat([x[:1] + self.ref_view_embedding, x[1:]], dim=0)
-        scale = self.scale_token.expand(B, 1, C).to(x.dtype)
+        scale = self.scale_token.expand(B, 1, C)
         outputs = []
         for i, block in enumerate(self.blocks):
             if i % 2 == 0:
-                joint = torch.cat([x.permute(1, 0, 2, 3).reshape(B, V * L, C), scale], dim=1)
+                joint = torch.cat([x.permute(1, 0, 2, 3).reshape(B, V * L, C), scale.to(x.dtype)], dim=1)
                 joint = self._run(block, joint)
                 x = joint[:, :-1].reshape(B, V, L, C).permute(1, 0, 2, 3)
                 scale = joint[:, -1:]

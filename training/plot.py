@@ -32,7 +32,9 @@ def plot(rows: list[dict], out: str) -> None:
     ax_total.plot(steps, [r["loss"] for r in rows], color="black")
     ax_total.set(title="total loss", xlabel="step", yscale="log")
     for name in terms:
-        ax_terms.plot(steps, [max(r["terms"].get(name, float("nan")), 1e-12) for r in rows], label=name)
+        values = [r["terms"].get(name, float("nan")) for r in rows]
+        if any(v > 0 for v in values):  # e.g. scale is 0 throughout on non-metric data: no curve
+            ax_terms.plot(steps, [v if v > 0 else float("nan") for v in values], label=name)
     ax_terms.set(title="loss terms (unweighted, summed over views)", xlabel="step", yscale="log")
     ax_terms.legend(fontsize=7)
     for ax in (ax_total, ax_terms):

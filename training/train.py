@@ -83,10 +83,11 @@ class Distributed:
         return self.rank == 0
 
     def all_mean(self, values: torch.Tensor) -> torch.Tensor:
+        """Mean over ranks of a CPU tensor (reduced on the device: nccl needs CUDA tensors)."""
         if self.world > 1:
-            values = values.clone()
+            values = values.to(self.device)
             dist.all_reduce(values)
-            values /= self.world
+            values = values.cpu() / self.world
         return values
 
     def gather(self, obj) -> list:

@@ -90,6 +90,19 @@ class Terms(unittest.TestCase):
         self.assertEqual(float(terms["normal"]), 0.0)
         self.assertEqual(float(terms["gradient_matching"]), 0.0)
 
+    def test_worst_pixels_excluded_for_real_data_only(self):
+        pred = perfect_prediction(self.views)
+        g = torch.Generator().manual_seed(0)
+        bad = (torch.rand(pred["ray_depth"].shape, generator=g) < 0.03) & ground_truth(self.views)["valid"]
+        pred["ray_depth"] = torch.where(bad, pred["ray_depth"] * 3, pred["ray_depth"])
+        pred["points_cam"] = torch.where(bad[..., None], pred["points_cam"] * 3, pred["points_cam"])
+        _, synthetic = compute_loss(pred, self.views, LossConfig())
+        real = [dict(v, is_synthetic=torch.zeros_like(v["is_synthetic"])) for v in self.views]
+        _, terms = compute_loss(pred, real, LossConfig())
+        for name in ("cam_points", "depth"):
+            self.assertGreater(float(synthetic[name]), 0.05, name)
+            self.assertLess(float(terms[name]), 2e-3, name)  # the 3 % outliers fall in the excluded 5 %
+
     def test_confidence_weighting_and_view_scaling(self):
         pred = perfect_prediction(self.views)
         pred["points_world"] = pred["points_world"] * 1.1 + 0.01

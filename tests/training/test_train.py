@@ -13,7 +13,7 @@ from unittest import mock
 import torch
 
 from tests.training.shards import converted_sample
-from training import checkpoint, train as train_module
+from training import checkpoint, evaluate, train as train_module
 from training.config import get_config
 from training.synthetic import synthetic_batch
 from training.train import Distributed, LossDiverged, Trainer, train
@@ -92,6 +92,20 @@ class Loop(unittest.TestCase):
         state = checkpoint.load(os.path.join(out, checkpoint.LAST))
         self.assertEqual(state["step"], 2)
         self.assertTrue(all(torch.isfinite(v).all() for v in state["model"].values()))
+
+    def test_evaluate_command(self):
+        out = os.path.join(self.tmp.name, "eval")
+        train(small_config(self.shards, out, 1))
+        result = os.path.join(out, "eval.json")
+        code = evaluate.main(["--checkpoint", os.path.join(out, checkpoint.LAST), "--shards", self.shards,
+                              "--samples", "2", "--inputs", "images_only", "mvs", "--out", result])
+        self.assertEqual(code, 0)
+        with open(result) as f:
+            metrics = json.load(f)["metrics"]
+        self.assertEqual(sorted(metrics), ["images_only", "mvs"])
+        for values in metrics.values():
+            # BlendedMVS is not metric: no metric-scale number.
+            self.assertEqual(sorted(values), ["ate_rmse", "auc5", "points_inlier", "points_rel", "ray_error_deg"])
 
     def test_two_process_torchrun_on_cpu(self):
         out = os.path.join(self.tmp.name, "ddp")
