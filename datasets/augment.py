@@ -4,6 +4,14 @@ Defaults follow the MapAnything recipe (``colorjitter+grayscale+gaublur``): colo
 (brightness 0.3, contrast 0.4, saturation 0.2, hue 0.1) with p = 0.75, grayscale with p = 0.05,
 Gaussian blur (5x5, sigma in [0.1, 1.0]) with p = 0.05. No flip, rotation or crop lives here:
 geometry is never augmented, so ``K``, pose and depth stay exact.
+
+Every colour operation is affine in RGB, so the four jitters (in random order, as torchvision
+does) and grayscale are composed into one ``x -> A x + b`` that ``datasets.views.normalise_image``
+applies in the same pass as the ImageNet normalisation, clipping to [0, 255] once at the end
+(torchvision clips after each step; the difference is confined to saturated pixels). Hue is a
+rotation about the grey axis; saturation and grayscale blend with the luma grey
+(0.299, 0.587, 0.114); contrast blends with the mean grey of the image at that step. The blur is
+applied to the uint8 image first: a linear filter commutes with an affine colour map.
 """
 
 from __future__ import annotations
@@ -13,6 +21,17 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+LUMA = np.array([0.299, 0.587, 0.114])
+_GREY_AXIS = np.ones(3) / np.sqrt(3)
+
+
+def hue_rotation(turns: float) -> np.ndarray:
+    """(3, 3) rotation of RGB about the grey axis by ``turns`` of a full circle."""
+    a = 2 * np.pi * turns
+    u = _GREY_AXIS
+    cross = np.array([[0, -u[2], u[1]], [u[2], 0, -u[0]], [-u[1], u[0], 0]])
+    return np.cos(a) * np.eye(3) + np.sin(a) * cross + (1 - np.cos(a)) * np.outer(u, u)
+
 
 @dataclass
 class Photometric:
@@ -20,39 +39,51 @@ class Photometric:
     contrast: float = 0.4
     saturation: float = 0.2
     hue: float = 0.1
-    """Maximum hue shift as a fraction of the full circle."""
+    """Maximum hue rotation as a fraction of the full circle."""
     p_jitter: float = 0.75
     p_grayscale: float = 0.05
     p_blur: float = 0.05
     blur_sigma: tuple[float, float] = (0.1, 1.0)
 
-    def __call__(self, rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """(H, W, 3) uint8 RGB -> augmented (H, W, 3) uint8 RGB of the same size."""
-        out = rgb
-        if rng.random() < self.p_jitter:
-            out = self._jitter(out, rng)
-        if rng.random() < self.p_grayscale:
-            grey = cv2.cvtColor(out, cv2.COLOR_RGB2GRAY)
-            out = np.repeat(grey[:, :, None], 3, axis=2)
-        if rng.random() < self.p_blur:
-            out = cv2.GaussianBlur(out, (5, 5), float(rng.uniform(*self.blur_sigma)))
-        return out
+    def __call__(self, image: np.ndarray, rng: np.random.Generator, *, bgr: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray | None]:
+        """(H, W, 3) uint8 RGB (BGR if ``bgr``) -> (possibly blurred image, (3, 4) colour map or None).
 
-    def _jitter(self, rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        x = rgb.astype(np.float32)
-        # The four jitters in random order, as torchvision's ColorJitter does.
-        for op in rng.permutation(4):
-            if op == 0:
-                x = x * rng.uniform(1 - self.brightness, 1 + self.brightness)
-            elif op == 1:
-                mean = cv2.cvtColor(np.clip(x, 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY).mean()
-                x = (x - mean) * rng.uniform(1 - self.contrast, 1 + self.contrast) + mean
-            elif op == 2:
-                grey = cv2.cvtColor(np.clip(x, 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)[:, :, None]
-                x = (x - grey) * rng.uniform(1 - self.saturation, 1 + self.saturation) + grey
-            else:
-                hsv = cv2.cvtColor(np.clip(x, 0, 255).astype(np.uint8), cv2.COLOR_RGB2HSV_FULL)
-                shift = int(round(rng.uniform(-self.hue, self.hue) * 256))
-                hsv[:, :, 0] = ((hsv[:, :, 0].astype(np.int32) + shift) % 256).astype(np.uint8)
-                x = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB_FULL).astype(np.float32)
-        return np.clip(x + 0.5, 0, 255).astype(np.uint8)
+        The colour map ``[A | b]`` acts on RGB values in [0, 255] whatever the image's channel
+        order: ``rgb' = A @ rgb + b``.
+        """
+        jitter, grey, blur = (rng.random() < p for p in (self.p_jitter, self.p_grayscale, self.p_blur))
+        A, b = np.eye(3), np.zeros(3)
+        if jitter:
+            mean_rgb = np.array(cv2.mean(image)[:3])
+            if bgr:
+                mean_rgb = mean_rgb[::-1]
+            for op in rng.permutation(4):
+                if op == 0:
+                    M, c = np.eye(3) * rng.uniform(1 - self.brightness, 1 + self.brightness), np.zeros(3)
+                elif op == 1:
+                    f = rng.uniform(1 - self.contrast, 1 + self.contrast)
+                    grey_mean = LUMA @ (A @ mean_rgb + b)
+                    M, c = np.eye(3) * f, np.full(3, (1 - f) * grey_mean)
+                elif op == 2:
+                    f = rng.uniform(1 - self.saturation, 1 + self.saturation)
+                    M, c = f * np.eye(3) + (1 - f) * np.outer(np.ones(3), LUMA), np.zeros(3)
+                else:
+                    M, c = hue_rotation(rng.uniform(-self.hue, self.hue)), np.zeros(3)
+                A, b = M @ A, M @ b + c
+        if grey:
+            G = np.outer(np.ones(3), LUMA)
+            A, b = G @ A, G @ b
+        if blur:
+            image = cv2.GaussianBlur(image, (5, 5), float(rng.uniform(*self.blur_sigma)))
+        if not (jitter or grey):
+            return image, None
+        return image, np.concatenate([A, b[:, None]], axis=1)
+
+
+def apply_colour(rgb: np.ndarray, colour: np.ndarray | None) -> np.ndarray:
+    """Apply a (3, 4) colour map to an (H, W, 3) uint8 image, clipped to uint8 (for previews and tests)."""
+    if colour is None:
+        return rgb
+    out = rgb.astype(np.float64) @ colour[:, :3].T + colour[:, 3]
+    return np.clip(np.round(out), 0, 255).astype(np.uint8)

@@ -10,18 +10,19 @@ target, centred (or at a random offset when ``jitter`` is set). The resized size
 integers, so the actual factors are ``sx = W' / W`` and ``sy = H' / H`` and those, not ``s``, go into
 the intrinsics. With pixel centres at integers (``datasets.views``):
 ``f -> f * s``, ``c -> (c + 0.5) * s - 0.5``, then ``c -> c - crop offset``.
-The image is area-averaged when shrinking and bilinear when enlarging; depth and masks take the
-source pixel under each output centre (nearest), so valid and invalid depth never mix.
+The image is resized bilinearly (area-averaged first by an integer factor when shrinking 2x or
+more) and cropped; depth and masks take the source pixel under each output centre
+(nearest), so valid and invalid depth never mix.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from .geometry import check_shape, crop_intrinsics, scale_intrinsics
-from .resize import nearest_resize, resize_image
 
 
 def aspect_resolutions(max_side: int = 518, min_aspect: float = 0.5, max_aspect: float = 3.0,
@@ -71,16 +72,31 @@ def plan_crop(src: tuple[int, int], target: tuple[int, int], rng: np.random.Gene
     return CropPlan(src=(w, h), resized=(rw, rh), offset=(left, top), target=(tw, th))
 
 
-def _crop(array: np.ndarray, plan: CropPlan) -> np.ndarray:
-    (left, top), (tw, th) = plan.offset, plan.target
-    return array[top:top + th, left:left + tw]
-
-
 def apply_image(rgb: np.ndarray, plan: CropPlan) -> np.ndarray:
-    """(H, W, 3) uint8 -> (H_t, W_t, 3) uint8."""
-    return np.ascontiguousarray(_crop(resize_image(rgb, *plan.resized), plan))
+    """(H, W, 3) uint8 -> (H_t, W_t, 3) uint8 (a view into the resized image).
+
+    OpenCV's bilinear resize maps output pixel x to source ``(x + 0.5) * W / W' - 0.5``: the
+    pixel-edge-aligned mapping the intrinsics follow. A shrink by 2x or more first area-averages by
+    the integer factor (against aliasing); the composition of two edge-aligned resizes is edge-aligned.
+    """
+    src = rgb
+    n = int(1 / max(plan.resized[0] / plan.src[0], plan.resized[1] / plan.src[1]))
+    if n >= 2:
+        src = cv2.resize(rgb, (max(1, round(plan.src[0] / n)), max(1, round(plan.src[1] / n))),
+                         interpolation=cv2.INTER_AREA)
+    resized = cv2.resize(src, plan.resized, interpolation=cv2.INTER_LINEAR)
+    (left, top), (tw, th) = plan.offset, plan.target
+    return resized[top:top + th, left:left + tw]
 
 
 def apply_nearest(array: np.ndarray, plan: CropPlan) -> np.ndarray:
-    """(H, W) depth or mask -> (H_t, W_t), nearest neighbour: no value is ever interpolated."""
-    return np.ascontiguousarray(_crop(nearest_resize(array, *plan.resized), plan))
+    """(H, W) depth or mask -> (H_t, W_t), nearest neighbour: no value is ever interpolated.
+
+    Equal to ``datasets.resize.nearest_resize`` to ``resized`` followed by the crop (each output
+    pixel takes the source pixel under its centre), computed for the kept pixels only.
+    """
+    (w, h), (rw, rh) = plan.src, plan.resized
+    (left, top), (tw, th) = plan.offset, plan.target
+    rows = np.minimum(((np.arange(top, top + th) + 0.5) * h / rh).astype(np.int64), h - 1)
+    cols = np.minimum(((np.arange(left, left + tw) + 0.5) * w / rw).astype(np.int64), w - 1)
+    return array.take(rows, axis=0).take(cols, axis=1)

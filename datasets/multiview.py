@@ -6,7 +6,7 @@
     loader = DataLoader(ds, batch_sampler=sampler, collate_fn=collate_views, num_workers=8)
     for epoch in ...: sampler.set_epoch(epoch); for views in loader: ...   # the epoch rides in the index
 
-Each item reads only its chosen frames through the manifest offsets (``ShardDataset.read_frame``).
+Each item reads only its chosen frames through the manifest offsets (``ShardDataset.read_fields``).
 
 **Epoch layout.** Dataset d contributes exactly ``count_d`` items per epoch (its virtual length):
 item i of d visits scene ``order_d[i mod n_d]`` where ``order_d`` is a permutation of d's scenes
@@ -26,13 +26,14 @@ import logging
 from collections import Counter
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 import torch
 
 from . import covis, walk
 from .augment import Photometric
 from .crops import aspect_resolutions, apply_image, apply_nearest, plan_crop
-from .reader import FrameData, ShardDataset
+from .reader import FrameData, ShardDataset, decode_fields
 from .views import make_view
 
 log = logging.getLogger(__name__)
@@ -125,27 +126,44 @@ class SceneSource:
         return None if idx is None else [names[i] for i in idx]
 
 
-def build_views(frames: list[FrameData], target: tuple[int, int], rng: np.random.Generator,
+def decode_frame(fields: dict[str, bytes]) -> tuple[FrameData, np.ndarray]:
+    """Decode one sample for the loader: (FrameData without its image, (H, W, 3) uint8 **BGR** image).
+
+    Everything but the image goes through ``decode_fields``. The image is decoded straight to
+    OpenCV's BGR order: resizing does not care about channel order, and ``normalise_image`` reads
+    the planes in RGB order for free, which saves the RGB copy of a full-size frame.
+    """
+    frame = decode_fields(fields, decode_image=False)
+    name = f"image.{frame.meta.get('image_format', 'jpg')}"
+    if name not in fields:
+        raise ValueError(f"sample has no {name}")
+    bgr = cv2.imdecode(np.frombuffer(fields[name], np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"{name}: unreadable image")
+    return frame, bgr
+
+
+def build_views(frames: list[tuple[FrameData, np.ndarray]], target: tuple[int, int], rng: np.random.Generator,
                 config: LoaderConfig) -> list[dict]:
-    """Crop, resize and augment decoded frames into view dicts (``datasets.views``) of size ``target`` (W, H)."""
+    """Crop, resize and augment ``decode_frame`` results into view dicts (``datasets.views``) of size ``target`` (W, H)."""
     out = []
-    for fr in frames:
-        h, w = fr.image.shape[:2]
+    for fr, bgr in frames:
+        h, w = bgr.shape[:2]
         plan = plan_crop((w, h), target, rng, max_zoom=config.max_zoom, jitter=config.jitter_crop)
-        rgb = apply_image(fr.image, plan)
+        image, colour = apply_image(bgr, plan), None
         if config.augment is not None:
-            rgb = config.augment(rgb, rng)
+            image, colour = config.augment(image, rng, bgr=True)
         depth = valid = None
         if fr.depth is not None:
             depth = apply_nearest(fr.depth, plan)
             valid = apply_nearest(fr.valid, plan) & (depth > 0)
         nonamb = fr.masks.get(NONAMBIGUOUS_MASK)
         m = fr.meta
-        out.append(make_view(rgb=rgb, depth_z=depth, valid=valid,
+        out.append(make_view(image=image, bgr=True, depth_z=depth, valid=valid,
                              non_ambiguous=None if nonamb is None else apply_nearest(nonamb, plan),
                              K=plan.intrinsics(fr.K), world_from_cam=fr.world_from_cam,
                              is_metric=m["is_metric"], is_synthetic=m["is_synthetic"],
-                             dataset=m["dataset"], scene=m["scene"], frame=m["frame"]))
+                             dataset=m["dataset"], scene=m["scene"], frame=m["frame"], colour=colour))
     return out
 
 
@@ -199,7 +217,7 @@ class MultiViewDataset(torch.utils.data.Dataset):
             scene = src.scenes[scene_index].name
             names = src.choose_frames(scene, k, rng)
             if names is not None:
-                frames = [src.shards.read_frame(scene, n) for n in names]
+                frames = [decode_frame(src.shards.read_fields(scene, n)) for n in names]
                 return build_views(frames, cfg.resolutions[res_index], rng, cfg)
             self.stats["scene_retries"] += 1
             log.debug("%s: scene %s cannot give %d distinct connected views; drawing another scene "

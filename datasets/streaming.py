@@ -51,8 +51,7 @@ import torch
 from . import format as fmt
 from . import manifest as mf
 from . import walk, wds
-from .multiview import LoaderConfig, SceneSource, build_views
-from .reader import decode_fields
+from .multiview import LoaderConfig, SceneSource, build_views, decode_frame
 from .views import collate_views
 
 log = logging.getLogger(__name__)
@@ -242,7 +241,7 @@ class StreamingMultiView(torch.utils.data.IterableDataset):
                     continue
                 _, chunk, idx = picked
                 try:
-                    frames = [decode_fields(chunk.frames[i][1]) for i in idx]
+                    frames = [decode_frame(chunk.frames[i][1]) for i in idx]
                 except ValueError as exc:
                     self._skip(ValueError(f"{chunk.scene}: {exc}"))
                     continue

@@ -88,6 +88,8 @@ def test_image_matches_claimed_camera(data):
             K2 = K.copy()
             K2[0, 2] += 0.5
             shifted.append(np.abs(img - truth.geometry.render(K2, T, w, h)[0]).mean())
+    # JPEG and resampling of a high-frequency texture leave ~18 grey levels; swapped channels give ~40
+    assert np.mean(diffs) < 25
     assert np.mean(diffs) < np.mean(shifted)
 
 
@@ -183,3 +185,14 @@ def test_intrinsics_fit_the_pixels_to_a_tenth_of_a_pixel(tmp_path):
                     K2[axis, 2] += d
                     cost[axis, s] += np.abs(img - truth.geometry.render(K2, T, w, h)[0]).mean()
     assert shifts[cost[0].argmin()] == 0 and shifts[cost[1].argmin()] == 0, cost
+
+
+def test_nearest_crop_equals_resize_then_crop():
+    from datasets.crops import apply_nearest
+    from datasets.resize import nearest_resize
+    rng = np.random.default_rng(1)
+    a = rng.random((48, 64))
+    for tgt in [(56, 42), (28, 56), (14, 14)]:
+        p = plan_crop((64, 48), tgt, rng, max_zoom=0.3, jitter=True)
+        (left, top), (tw, th) = p.offset, p.target
+        np.testing.assert_array_equal(apply_nearest(a, p), nearest_resize(a, *p.resized)[top:top + th, left:left + tw])

@@ -9,7 +9,7 @@ def _view(h=6, w=8, frame="f0", depth=True):
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
     d = rng.uniform(1, 2, (h, w)).astype(np.float32) if depth else None
-    return views.make_view(rgb=rgb, depth_z=d, valid=None, non_ambiguous=None, K=np.eye(3),
+    return views.make_view(image=rgb, depth_z=d, valid=None, non_ambiguous=None, K=np.eye(3),
                            world_from_cam=np.eye(4), is_metric=True, is_synthetic=False,
                            dataset="ds", scene="s", frame=frame), rgb
 
@@ -30,9 +30,15 @@ def test_collate_shapes_and_types():
     assert set(b0) == set(views.VIEW_KEYS)
 
 
-def test_normalisation_round_trip():
+def test_normalisation_round_trip_rgb_and_bgr():
     view, rgb = _view()
     np.testing.assert_array_equal(views.denormalise_image(view["img"]), rgb)
+    from_bgr = views.normalise_image(np.ascontiguousarray(rgb[..., ::-1]), bgr=True)
+    np.testing.assert_array_equal(from_bgr.numpy(), view["img"].numpy())
+    mean = torch.tensor(views.IMAGENET_MEAN).view(3, 1, 1)
+    std = torch.tensor(views.IMAGENET_STD).view(3, 1, 1)
+    expected = (torch.from_numpy(rgb).permute(2, 0, 1).float() / 255 - mean) / std
+    torch.testing.assert_close(view["img"], expected, atol=1e-5, rtol=0)
     assert abs(float(views.normalise_image(np.full((1, 1, 3), 124, np.uint8))[0, 0, 0])) < 0.01
 
 
