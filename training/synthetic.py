@@ -14,7 +14,7 @@ def scene_views(views: int, width: int, height: int, variant: int = 0) -> list[d
     out = []
     for i, world_from_cam in enumerate(poses):
         rgb, depth = scene.render(K, world_from_cam, width, height)
-        out.append(make_view(rgb=rgb, depth_z=depth.astype("float32"), valid=None, non_ambiguous=None, K=K,
+        out.append(make_view(image=rgb, depth_z=depth.astype("float32"), valid=None, non_ambiguous=None, K=K,
                              world_from_cam=world_from_cam, is_metric=True, is_synthetic=True,
                              dataset="synthetic", scene=f"room{variant}", frame=f"{i:04d}"))
     return out

@@ -284,6 +284,9 @@ def main(argv=None) -> int:
     except LossDiverged as exc:
         print(f"training stopped: {exc}", file=sys.stderr)
         return 1
+    except (FileNotFoundError, ValueError) as exc:  # no shards, empty split, batch too large for the data
+        print(f"cannot train: {exc}", file=sys.stderr)
+        return 2
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()
