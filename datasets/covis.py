@@ -9,7 +9,9 @@ to a temporary name, then renamed. Contents:
 - attribute ``params``: JSON of the parameters that produced it (a changed parameter means recompute);
 - dataset ``frame_names``: (N,) UTF-8 strings, the matrix's row/column order;
 - dataset ``matrix``: (N, N) float32, ``matrix[i, j]`` = fraction of frame i's valid pixels seen
-  by frame j (row = source, column = target); absent when unavailable.
+  by frame j (row = source, column = target); absent when unavailable. The diagonal is exactly 1 for
+  frames with valid depth (0 for a frame whose depth is all invalid); rows and columns of frames
+  without depth are NaN (unknown, not zero). Written by ``python -m covisibility.compute``.
 """
 
 from __future__ import annotations
