@@ -85,10 +85,12 @@ class TrainConfig:
     weight_decay: float = 0.05
     betas: tuple[float, float] = (0.9, 0.95)
     grad_clip: float = 1.0
-    views: int = 4  # views per scene (stage 1: 4)
+    views: int = 4  # most views per scene (stage 1: 4; stage 2: 24)
+    min_views: int | None = 2  # fewest views; one count drawn per batch (the code: variable 2..N); None: fixed
     scenes_per_batch: int = 9  # per process: max_num_of_imgs_per_gpu 36 // 4 views
     width: int = 518
     height: int = 392  # 518 x 392 is one of the code's 518_many_ar shapes
+    many_aspect_ratios: bool = True  # one (W, H) per batch from 518_many_ar (longer side max(width, height))
     seed: int = 0  # the process seed is seed + rank
     amp: bool = True  # bf16 autocast on GPU (never on CPU: the code maps bf16 to fp16 there)
     checkpoint_every: int = 1000
@@ -121,7 +123,8 @@ def _tiny() -> Config:
                         dpt_feature_dim=32, dpt_layer_dims=(16, 32, 64, 64), pose_head_dim=128,
                         scale_head_dim=64)
     train = TrainConfig(steps=2000, warmup_steps=20, lr=1e-3, min_lr=1e-5, encoder_lr=1e-3,
-                        encoder_min_lr=1e-5, views=4, scenes_per_batch=2, width=112, height=112,
+                        encoder_min_lr=1e-5, views=4, min_views=None, scenes_per_batch=2, width=112,
+                        height=112, many_aspect_ratios=False,
                         checkpoint_every=500, log_every=1, workers=0, out="runs/tiny")
     return Config(name="tiny", model=model, train=train)
 

@@ -28,12 +28,13 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from datasets.augment import Photometric
+from datasets.crops import aspect_resolutions
 from datasets.manifest import part_files
 from datasets.multiview import DynamicBatchSampler, LoaderConfig, MultiViewDataset
 from datasets.reader import ShardDataset
 from datasets.views import collate_views
 from training import checkpoint
-from training.config import DEFAULT_CONFIG, Config, apply_overrides, get_config
+from training.config import DEFAULT_CONFIG, Config, TrainConfig, apply_overrides, get_config
 from training.inputs import build_inputs, sample_training_masks
 from training.losses import compute_loss
 from training.model import build_model
@@ -165,12 +166,21 @@ class Trainer:
         return mean_loss, dict(zip(names, stats[1:].tolist())), grad_norm
 
 
+def loader_config(t: TrainConfig) -> LoaderConfig:
+    resolutions = aspect_resolutions(max(t.width, t.height)) if t.many_aspect_ratios else [(t.width, t.height)]
+    return LoaderConfig(num_views=(t.min_views or t.views, t.views), resolutions=resolutions,
+                        augment=Photometric() if t.augment else None, split=t.split, seed=t.seed)
+
+
 def build_loader(cfg: Config, env: Distributed, folders: list[str]):
     """The loader's multi-view dataset over ``folders`` (each dataset's virtual length = its frames in the
-    split), one fixed resolution and view count, and a function giving the batches from a global step."""
+    split) and a function giving the batches from a global step on.
+
+    Each batch has one view count and one resolution (the loader's DynamicBatchSampler, which keeps the
+    images per batch near views * scenes_per_batch); epochs can differ in length, so a global step is
+    located by walking the epochs' lengths."""
     t = cfg.train
-    lcfg = LoaderConfig(num_views=(t.views, t.views), resolutions=[(t.width, t.height)],
-                        augment=Photometric() if t.augment else None, split=t.split, seed=t.seed)
+    lcfg = loader_config(t)
     parts = []
     for folder in folders:
         shards = ShardDataset(folder)
@@ -182,6 +192,7 @@ def build_loader(cfg: Config, env: Distributed, folders: list[str]):
     dataset = MultiViewDataset(parts, lcfg)
     per_batch = t.views * t.scenes_per_batch
     sampler = DynamicBatchSampler(len(dataset), lcfg, per_batch, rank=env.rank, world_size=env.world, seed=t.seed)
+    sampler.set_epoch(0)
     steps_per_epoch = len(sampler)
     if steps_per_epoch == 0:
         raise ValueError(f"{len(dataset)} samples give no batch of {t.scenes_per_batch} per rank "
@@ -189,15 +200,22 @@ def build_loader(cfg: Config, env: Distributed, folders: list[str]):
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, collate_fn=collate_views,
                                          num_workers=t.workers, pin_memory=env.device.type == "cuda")
 
-    def batches(start_step: int):
-        """Batches from global step ``start_step`` on; the position is (epoch, step in epoch) of the step."""
-        step = start_step
+    def locate(step: int) -> tuple[int, int]:
+        epoch = 0
         while True:
-            epoch, within = divmod(step, steps_per_epoch)
+            sampler.set_epoch(epoch)
+            if step < len(sampler):
+                return epoch, step
+            step -= len(sampler)
+            epoch += 1
+
+    def batches(start_step: int):
+        """Batches from global step ``start_step`` on."""
+        epoch, within = locate(start_step)
+        while True:
             sampler.set_epoch(epoch, within)
-            for views in loader:
-                yield views
-                step += 1
+            yield from loader
+            epoch, within = epoch + 1, 0
 
     return batches, steps_per_epoch
 
@@ -216,7 +234,7 @@ def train(cfg: Config, on_step=None) -> list[float]:
     log = open(os.path.join(t.out, "metrics.jsonl"), "a") if env.main else None
     bar = tqdm(total=t.steps, initial=trainer.step_count, disable=not env.main, desc="train", file=sys.stderr)
     if env.main:
-        tqdm.write(f"config {cfg.name}: datasets {folders}, {steps_per_epoch} steps/epoch/rank, "
+        tqdm.write(f"config {cfg.name}: datasets {folders}, {steps_per_epoch} steps in epoch 0 per rank, "
                    f"{env.world} process(es) on {env.device}, from step {trainer.step_count}")
     losses = []
     started = time.time()

@@ -56,7 +56,15 @@ class Loop(unittest.TestCase):
         cls.tmp.cleanup()
 
     def test_resume_equals_uninterrupted(self):
-        full = train(small_config(self.shards, os.path.join(self.tmp.name, "full"), 4))
+        def config(out):
+            # 2 or 3 views and one of several aspect ratios per batch: epochs differ in length, and the
+            # resume lands in epoch 0 while the steps after it run in epoch 1.
+            cfg = small_config(self.shards, out, 4)
+            cfg.train.views, cfg.train.min_views, cfg.train.scenes_per_batch = 3, 2, 2
+            cfg.train.many_aspect_ratios = True
+            return cfg
+
+        full = train(config(os.path.join(self.tmp.name, "full")))
 
         class Interrupted(Exception):
             pass
@@ -67,9 +75,9 @@ class Loop(unittest.TestCase):
 
         out = os.path.join(self.tmp.name, "resumed")
         with self.assertRaises(Interrupted):
-            train(small_config(self.shards, out, 4), on_step=stop_after_two)
+            train(config(out), on_step=stop_after_two)
         self.assertEqual(checkpoint.load(os.path.join(out, checkpoint.LAST))["step"], 2)
-        rest = train(small_config(self.shards, out, 4))
+        rest = train(config(out))
         self.assertEqual(len(rest), 2)
         self.assertEqual(rest, full[2:])  # bit-identical losses on the steps after the resume
         with open(os.path.join(out, "metrics.jsonl")) as f:
