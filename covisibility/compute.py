@@ -85,7 +85,10 @@ def compute_scene(ds: ShardDataset, scene: str, params: Params, device: str) -> 
     abs_tol, rel_tol = tolerance(info.is_metric, views, params.abs_tol_m, params.rel_tol,
                                  params.temperature_m, params.nonmetric_median_depth_m)
     matrix = covisibility_matrix(views, abs_tol, rel_tol, device=device)
-    return covis.SceneCovisibility(scene, info.frame_names, matrix, dict(wanted, abs_tol_scene_units=abs_tol))
+    missing = sum(v.depth is None for v in views)
+    note = f"{missing} of {len(views)} frames have no depth: their rows and columns are NaN" if missing else ""
+    return covis.SceneCovisibility(scene, info.frame_names, matrix, dict(wanted, abs_tol_scene_units=abs_tol),
+                                   reason=note)
 
 
 def is_done(path: str, wanted: dict) -> bool:

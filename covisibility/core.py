@@ -178,11 +178,12 @@ def _count_batch(z, row_terms, col_terms, shift, width: int, height: int, depth_
     q = [torch.addcmul(shift[k], z, row_terms[k] + col_terms[k]) for k in range(3)]
     inv = q[2].clamp_min(0).reciprocal_()  # behind the camera: +inf, clamped onto the border
     # 1.5 = nearest pixel centre (+0.5) in the padded frame (+1); floor of a value >= 0 is its index.
-    col = torch.addcmul(torch.tensor(1.5), q[0], inv).clamp_(0, width + 1).floor_()
-    row = torch.addcmul(torch.tensor(1.5), q[1], inv).clamp_(0, height + 1).floor_()
+    half = torch.tensor(1.5, device=z.device)
+    col = torch.addcmul(half, q[0], inv).clamp_(0, width + 1).floor_()
+    row = torch.addcmul(half, q[1], inv).clamp_(0, height + 1).floor_()
     local = torch.add(col, row, alpha=width + 2).nan_to_num_(nan=0.0)  # NaN (no source depth): a corner
     err = (q[2] - torch.take(depth_padded, local.long())).abs_()
-    return (err < torch.add(torch.tensor(abs_tol), q[2], alpha=rel_tol)).sum((1, 2))
+    return (err < torch.add(torch.tensor(abs_tol, device=z.device), q[2], alpha=rel_tol)).sum((1, 2))
 
 
 def covisibility_matrix(views: list[View], abs_tol: float, rel_tol: float, device="cpu",

@@ -112,6 +112,17 @@ def test_scenes_without_depth_are_unavailable_with_a_reason(tmp_path):
     assert compute.run(folder, progress=False).skipped == 1  # recorded, not retried forever
 
 
+def test_frames_without_depth_in_a_scene_with_depth_are_nan(tmp_path):
+    frames = _scenes(1, 3)["scene 0"]
+    frames[1].depth = None
+    folder = write_dataset(str(tmp_path / "shards"), {"partial": frames})
+    compute.run(folder, progress=False)
+    r = covis.read_scene(folder, "partial")
+    assert r.available and "1 of 3 frames have no depth" in r.reason
+    assert np.isnan(r.matrix[1]).all() and np.isnan(r.matrix[:, 1]).all()
+    assert r.matrix[0, 0] == 1 and r.matrix[0, 2] > 0.3
+
+
 def test_cli_on_fake_blendedmvs_with_plots(tmp_path, monkeypatch, capsys):
     # The README demo: non-metric shards from the BlendedMVS converter, heatmaps per scene.
     fake_blendedmvs.write(str(tmp_path / "raw"), n_scenes=2, n_frames=4)
