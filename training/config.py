@@ -99,6 +99,7 @@ class TrainConfig:
     shards: tuple[str, ...] = ("shards",)  # dataset folders, or folders holding them
     split: str | None = "train"  # scenes of this split only (None: all)
     samples_per_dataset: int | None = None  # virtual length per dataset and epoch (None: its frame count)
+    mixture: str | None = None  # instead: "N @ dataset + ..." or a YAML/JSON file (datasets.mixture)
     augment: bool = True  # the loader's photometric augmentation (colorjitter+grayscale+gaublur)
     workers: int = 8  # DataLoader worker processes
     out: str = "runs/default"
@@ -141,7 +142,8 @@ def _small() -> Config:
 
 def _v1() -> Config:
     """MapAnything V1 (model=mapanything_v1): DINOv2 ViT-L/14 + 24-block AAT of width 768."""
-    return Config(name="v1", train=TrainConfig(out="runs/v1"))
+    # The code turns encoder gradient checkpointing on in all main runs.
+    return Config(name="v1", model=ModelConfig(gradient_checkpointing=True), train=TrainConfig(out="runs/v1"))
 
 
 def _v1_1() -> Config:

@@ -29,6 +29,7 @@ from tqdm import tqdm
 
 from datasets.augment import Photometric
 from datasets.crops import aspect_resolutions
+from datasets import mixture
 from datasets.manifest import part_files
 from datasets.multiview import DynamicBatchSampler, LoaderConfig, MultiViewDataset
 from datasets.reader import ShardDataset
@@ -172,23 +173,31 @@ def loader_config(t: TrainConfig) -> LoaderConfig:
                         augment=Photometric() if t.augment else None, split=t.split, seed=t.seed)
 
 
-def build_loader(cfg: Config, env: Distributed, folders: list[str]):
-    """The loader's multi-view dataset over ``folders`` (each dataset's virtual length = its frames in the
-    split) and a function giving the batches from a global step on.
+def dataset_parts(t: TrainConfig) -> list[tuple[str, int]]:
+    """(dataset folder, virtual length per epoch) pairs: from ``train.mixture`` (the loader's grammar,
+    e.g. ``"1000 @ blendedmvs + 500 @ mpsd"``, names resolved under the first ``train.shards`` entry),
+    or every dataset found in ``train.shards`` with its frame count in the split."""
+    if t.mixture:
+        return [(e.folder(t.shards[0]), e.count) for e in mixture.from_spec(t.mixture)]
+    parts = []
+    for folder in find_datasets(t.shards):
+        shards = ShardDataset(folder)
+        frames = sum(s.frame_count for s in shards.scenes() if t.split is None or s.split == t.split)
+        if frames:
+            parts.append((folder, t.samples_per_dataset or frames))
+    if not parts:
+        raise ValueError(f"no scenes in split {t.split!r} under {list(t.shards)} (use --set train.split=none for all)")
+    return parts
+
+
+def build_loader(cfg: Config, env: Distributed, parts: list[tuple[str, int]]):
+    """The loader's multi-view dataset over ``parts`` and a function giving the batches from a global step on.
 
     Each batch has one view count and one resolution (the loader's DynamicBatchSampler, which keeps the
     images per batch near views * scenes_per_batch); epochs can differ in length, so a global step is
     located by walking the epochs' lengths."""
     t = cfg.train
     lcfg = loader_config(t)
-    parts = []
-    for folder in folders:
-        shards = ShardDataset(folder)
-        frames = sum(s.frame_count for s in shards.scenes() if t.split is None or s.split == t.split)
-        if frames:
-            parts.append((folder, t.samples_per_dataset or frames))
-    if not parts:
-        raise ValueError(f"no scenes in split {t.split!r} in {folders} (use --set train.split=none for all)")
     dataset = MultiViewDataset(parts, lcfg)
     per_batch = t.views * t.scenes_per_batch
     sampler = DynamicBatchSampler(len(dataset), lcfg, per_batch, rank=env.rank, world_size=env.world, seed=t.seed)
@@ -225,16 +234,16 @@ def train(cfg: Config, on_step=None) -> list[float]:
     env = Distributed()
     t = cfg.train
     os.makedirs(t.out, exist_ok=True)
-    folders = find_datasets(t.shards)
+    parts = dataset_parts(t)
     trainer = Trainer(cfg, env)
     last = os.path.join(t.out, checkpoint.LAST)
     if os.path.exists(last):
         trainer.load(checkpoint.load(last))
-    batches, steps_per_epoch = build_loader(cfg, env, folders)
+    batches, steps_per_epoch = build_loader(cfg, env, parts)
     log = open(os.path.join(t.out, "metrics.jsonl"), "a") if env.main else None
     bar = tqdm(total=t.steps, initial=trainer.step_count, disable=not env.main, desc="train", file=sys.stderr)
     if env.main:
-        tqdm.write(f"config {cfg.name}: datasets {folders}, {steps_per_epoch} steps in epoch 0 per rank, "
+        tqdm.write(f"config {cfg.name}: datasets {parts}, {steps_per_epoch} steps in epoch 0 per rank, "
                    f"{env.world} process(es) on {env.device}, from step {trainer.step_count}")
     losses = []
     started = time.time()
@@ -279,7 +288,9 @@ def parse_args(argv=None) -> Config:
     p.add_argument("--shards", nargs="+", help="dataset folders or folders of them (default ./shards)")
     p.add_argument("--steps", type=int, help="total optimisation steps")
     p.add_argument("--out", help="run folder: metrics.jsonl, checkpoints (resumed when present)")
-    p.add_argument("--views", type=int, help="views per scene")
+    p.add_argument("--views", type=int, help="most views per scene")
+    p.add_argument("--mixture", help='datasets and samples per epoch, e.g. "1000 @ blendedmvs + 500 @ mpsd" '
+                                     "or a YAML/JSON file (names resolve under the first --shards folder)")
     p.add_argument("--encoder-weights", help="local DINOv2 state_dict (.pth) for the image encoder")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override any config value, e.g. train.lr=1e-4 (repeatable)")
@@ -287,7 +298,7 @@ def parse_args(argv=None) -> Config:
     cfg = get_config(a.config)
     apply_overrides(cfg, a.set)
     for key, value in (("shards", tuple(a.shards) if a.shards else None), ("steps", a.steps), ("out", a.out),
-                       ("views", a.views)):
+                       ("views", a.views), ("mixture", a.mixture)):
         if value is not None:
             setattr(cfg.train, key, value)
     if a.encoder_weights:
