@@ -5,13 +5,17 @@
 Builds a fake BlendedMVS tree at native BlendedMVS size, converts it, writes a banded covisibility
 matrix, then times in one process (one worker):
 
-- ``decode only``: read each sampled frame's members through the manifest and decode its JPEG, EXR
-  and mask PNG (``ShardDataset.read_frame``), nothing else;
-- ``random access``: ``MultiViewDataset`` items (walk, read, decode, resize+crop to a 518 px
-  resolution, photometric augmentation, normalisation to tensors) over the same frames;
+- ``decode only``: read each sampled frame's members through the manifest and decode its JPEG
+  (``io.decode_image``, RGB) and EXR (``io.decode_exr_depth``), nothing else; a stricter variant
+  decodes the JPEG to OpenCV's native BGR (no RGB copy), as the loader does;
+- ``random access``: ``MultiViewDataset`` items (walk, read, decode JPEG + EXR + valid PNG,
+  resize+crop to a 518 px resolution, photometric augmentation, normalisation to tensors) over
+  the same frames;
 - ``streaming``: ``StreamingMultiView`` over the same shards read as local files.
 
-The ratio loader / decode-only is the loader's overhead; the target is at least 0.8.
+The ratio loader / decode-only is the loader's overhead; the target is at least 0.8. Timings are
+the best of interleaved rounds, per wall second and per CPU second of this one-thread process (the
+CPU figure is the per-worker cost even on a machine shared with other jobs).
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ import torch
 from converters.blendedmvs import BlendedMVSConverter, BlendedMVSConfig
 from converters import driver
 from converters.fakes import blendedmvs as fake
-from datasets import covis
+from datasets import covis, io
 from datasets.multiview import LoaderConfig, MultiViewDataset
 from datasets.reader import ShardDataset
 from datasets.streaming import StreamingMultiView, StreamSource
@@ -79,9 +83,17 @@ def main(argv=None) -> None:
                                     batches_per_epoch=max(1, len(picked) // 8), rank=0, world_size=1)
         stream_views = sum(len(views) * len(views[0]["scene"]) for views in stream)
 
-        def decode_only():
+        def decode_only():  # the issue's baseline: the same JPEG and EXR members, our decoders
             for scene, frame in picked:
-                shards.read_frame(scene, frame)
+                fields = shards.read_fields(scene, frame)
+                io.decode_image(fields["image.jpg"])
+                io.decode_exr_depth(fields["depth.exr"])
+
+        def decode_raw():  # stricter: OpenCV's own BGR output, without our RGB copy
+            for scene, frame in picked:
+                fields = shards.read_fields(scene, frame)
+                cv2.imdecode(np.frombuffer(fields["image.jpg"], np.uint8), cv2.IMREAD_COLOR)
+                io.decode_exr_depth(fields["depth.exr"])
 
         def random_access():
             for i in range(args.items):
@@ -91,7 +103,8 @@ def main(argv=None) -> None:
             for _ in stream:
                 pass
 
-        modes = (("decode", decode_only, len(picked)), ("random", random_access, len(picked)),
+        modes = (("decode", decode_only, len(picked)), ("raw", decode_raw, len(picked)),
+                 ("random", random_access, len(picked)),
                  ("stream", streaming, stream_views))
         best = {name: (0.0, 0.0) for name, _, _ in modes}
         # Interleaved rounds, best of each: the machine is shared and the fastest run is the least
@@ -103,12 +116,16 @@ def main(argv=None) -> None:
           f"output 518 px ({len(cfg.resolutions)} aspect ratios), 2-4 views, augmentation on, 1 worker "
           f"(torch and OpenCV threads 1), best of {args.rounds} interleaved rounds, "
           f"{platform.python_implementation()} {platform.python_version()}")
-    (dw, dc) = best["decode"]
-    print(f"  {'':28s} {'per wall s':>12s} {'per CPU s':>12s} {'ratio (CPU)':>12s}")
-    for name, label, unit in (("decode", "decode only (JPEG+EXR+PNG)", "frames"),
-                              ("random", "random access loader", "views"), ("stream", "streaming loader (local)", "views")):
+    dc = best["decode"][1]
+    print(f"  {'':36s} {'per wall s':>12s} {'per CPU s':>12s} {'ratio (CPU)':>12s}")
+    for name, label, unit in (("decode", "decode only: JPEG (RGB) + EXR", "frames"),
+                              ("raw", "decode only: JPEG (BGR) + EXR", "frames"),
+                              ("random", "random access loader", "views"),
+                              ("stream", "streaming loader (local files)", "views")):
         w, c = best[name]
-        print(f"  {label:28s} {w:7.1f} {unit:>6s} {c:7.1f} {unit:>6s} {c / dc:11.2f}x")
+        print(f"  {label:36s} {w:7.1f} {unit:>6s} {c:7.1f} {unit:>6s} {c / dc:11.2f}x")
+    print(f"  loader / stricter BGR baseline (CPU): random access {best['random'][1] / best['raw'][1]:.2f}x, "
+          f"streaming {best['stream'][1] / best['raw'][1]:.2f}x")
 
 if __name__ == "__main__":
     main()

@@ -6,9 +6,9 @@ Gaussian blur (5x5, sigma in [0.1, 1.0]) with p = 0.05. No flip, rotation or cro
 geometry is never augmented, so ``K``, pose and depth stay exact.
 
 Every colour operation is affine in RGB, so the four jitters (in random order, as torchvision
-does) and grayscale are composed into one ``x -> A x + b`` that ``datasets.views.normalise_image``
-applies in the same pass as the ImageNet normalisation, clipping to [0, 255] once at the end
-(torchvision clips after each step; the difference is confined to saturated pixels). Hue is a
+does) and grayscale are composed into one ``x -> A x + b``, applied in one pass (``cv2.transform``)
+and clipped to [0, 255] once at the end (torchvision clips after each step; the difference is
+confined to saturated pixels). Hue is a
 rotation about the grey axis; saturation and grayscale blend with the luma grey
 (0.299, 0.587, 0.114); contrast blends with the mean grey of the image at that step. The blur is
 applied to the uint8 image first: a linear filter commutes with an affine colour map.
@@ -45,13 +45,14 @@ class Photometric:
     p_blur: float = 0.05
     blur_sigma: tuple[float, float] = (0.1, 1.0)
 
-    def __call__(self, image: np.ndarray, rng: np.random.Generator, *, bgr: bool = False
-                 ) -> tuple[np.ndarray, np.ndarray | None]:
-        """(H, W, 3) uint8 RGB (BGR if ``bgr``) -> (possibly blurred image, (3, 4) colour map or None).
+    def __call__(self, image: np.ndarray, rng: np.random.Generator, *, bgr: bool = False) -> np.ndarray:
+        """(H, W, 3) uint8 RGB (BGR if ``bgr``) -> the augmented image, same size, order and type."""
+        image, colour = self.draw(image, rng, bgr=bgr)
+        return apply_colour(image, colour, bgr=bgr)
 
-        The colour map ``[A | b]`` acts on RGB values in [0, 255] whatever the image's channel
-        order: ``rgb' = A @ rgb + b``.
-        """
+    def draw(self, image: np.ndarray, rng: np.random.Generator, *, bgr: bool = False
+             ) -> tuple[np.ndarray, np.ndarray | None]:
+        """(possibly blurred image, (3, 4) colour map ``[A | b]`` or None): ``rgb' = A @ rgb + b`` on [0, 255]."""
         jitter, grey, blur = (rng.random() < p for p in (self.p_jitter, self.p_grayscale, self.p_blur))
         A, b = np.eye(3), np.zeros(3)
         if jitter:
@@ -81,9 +82,11 @@ class Photometric:
         return image, np.concatenate([A, b[:, None]], axis=1)
 
 
-def apply_colour(rgb: np.ndarray, colour: np.ndarray | None) -> np.ndarray:
-    """Apply a (3, 4) colour map to an (H, W, 3) uint8 image, clipped to uint8 (for previews and tests)."""
+def apply_colour(image: np.ndarray, colour: np.ndarray | None, *, bgr: bool = False) -> np.ndarray:
+    """Apply a (3, 4) RGB colour map to an (H, W, 3) uint8 image (BGR if ``bgr``), rounded and clipped to uint8."""
     if colour is None:
-        return rgb
-    out = rgb.astype(np.float64) @ colour[:, :3].T + colour[:, 3]
-    return np.clip(np.round(out), 0, 255).astype(np.uint8)
+        return image
+    colour = np.asarray(colour, dtype=np.float64)
+    if bgr:  # the same map with rows and columns in BGR order
+        colour = np.concatenate([colour[::-1, 2::-1], colour[::-1, 3:]], axis=1)
+    return cv2.transform(image, colour)

@@ -150,9 +150,9 @@ def build_views(frames: list[tuple[FrameData, np.ndarray]], target: tuple[int, i
     for fr, bgr in frames:
         h, w = bgr.shape[:2]
         plan = plan_crop((w, h), target, rng, max_zoom=config.max_zoom, jitter=config.jitter_crop)
-        image, colour = apply_image(bgr, plan), None
+        image = apply_image(bgr, plan)
         if config.augment is not None:
-            image, colour = config.augment(image, rng, bgr=True)
+            image = config.augment(image, rng, bgr=True)
         depth = valid = None
         if fr.depth is not None:
             depth = apply_nearest(fr.depth, plan)
@@ -163,7 +163,7 @@ def build_views(frames: list[tuple[FrameData, np.ndarray]], target: tuple[int, i
                              non_ambiguous=None if nonamb is None else apply_nearest(nonamb, plan),
                              K=plan.intrinsics(fr.K), world_from_cam=fr.world_from_cam,
                              is_metric=m["is_metric"], is_synthetic=m["is_synthetic"],
-                             dataset=m["dataset"], scene=m["scene"], frame=m["frame"], colour=colour))
+                             dataset=m["dataset"], scene=m["scene"], frame=m["frame"]))
     return out
 
 

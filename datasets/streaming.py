@@ -93,7 +93,7 @@ class _Chunk:
 
 class StreamingMultiView(torch.utils.data.IterableDataset):
     def __init__(self, sources: list[StreamSource], config: LoaderConfig | None = None, *,
-                 images_per_batch: int = 48, max_buffered_frames: int = 64, sets_per_visit: int = 4,
+                 images_per_batch: int = 48, max_buffered_frames: int = 64, sets_per_visit: int = 8,
                  resampled: bool = False, batches_per_epoch: int | None = None,
                  rank: int | None = None, world_size: int | None = None):
         if resampled and batches_per_epoch is None:

@@ -36,12 +36,8 @@ import torch
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 # (x / 255 - mean) / std as one multiply-add per channel.
-_SCALE = 1 / (255 * np.array(IMAGENET_STD))
-_OFFSET = -np.array(IMAGENET_MEAN) / np.array(IMAGENET_STD)
-_SCALE_T = torch.tensor(_SCALE, dtype=torch.float32).view(3, 1, 1)
-_OFFSET_T = torch.tensor(_OFFSET, dtype=torch.float32).view(3, 1, 1)
-_NORMALISED_0 = torch.tensor(_OFFSET, dtype=torch.float32)[:, None]
-_NORMALISED_255 = torch.tensor(255 * _SCALE + _OFFSET, dtype=torch.float32)[:, None]
+_SCALE = torch.tensor([1 / (255 * s) for s in IMAGENET_STD]).view(3, 1, 1)
+_OFFSET = torch.tensor([-m / s for m, s in zip(IMAGENET_MEAN, IMAGENET_STD)]).view(3, 1, 1)
 
 TENSOR_KEYS = ("img", "depth_z", "valid_mask", "non_ambiguous_mask", "K", "world_from_cam", "true_shape")
 FLAG_KEYS = ("is_metric", "is_synthetic", "has_depth")
@@ -49,24 +45,13 @@ NAME_KEYS = ("dataset", "scene", "frame")
 VIEW_KEYS = TENSOR_KEYS + FLAG_KEYS + NAME_KEYS
 
 
-def normalise_image(image: np.ndarray, colour: np.ndarray | None = None, *, bgr: bool = False) -> torch.Tensor:
-    """(H, W, 3) uint8 RGB (BGR if ``bgr``) -> (3, H, W) float32 RGB normalised with the ImageNet mean/std.
-
-    ``colour``: an optional (3, 4) affine colour map ``[A | b]`` on [0, 255] RGB values
-    (``datasets.augment``), applied first and clipped to [0, 255].
-    """
+def normalise_image(image: np.ndarray, *, bgr: bool = False) -> torch.Tensor:
+    """(H, W, 3) uint8 RGB (BGR if ``bgr``) -> (3, H, W) float32 RGB normalised with the ImageNet mean/std."""
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"image must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
-    h, w = image.shape[:2]
     planes = cv2.split(image)  # the fast HWC -> CHW transpose
     planes = torch.from_numpy(np.stack(planes[::-1] if bgr else planes)).float()
-    if colour is None:
-        return planes.mul_(_SCALE_T).add_(_OFFSET_T)
-    colour = np.asarray(colour, dtype=np.float64).reshape(3, 4)
-    A = torch.tensor(_SCALE[:, None] * colour[:, :3], dtype=torch.float32)
-    b = torch.tensor(_SCALE * colour[:, 3] + _OFFSET, dtype=torch.float32)[:, None]
-    x = torch.addmm(b, A, planes.view(3, -1))  # colour map and normalisation in one product
-    return x.clamp_(_NORMALISED_0, _NORMALISED_255).view(3, h, w)  # [0, 255] in normalised units
+    return planes.mul_(_SCALE).add_(_OFFSET)
 
 
 def denormalise_image(img: torch.Tensor) -> np.ndarray:
@@ -80,7 +65,7 @@ def denormalise_image(img: torch.Tensor) -> np.ndarray:
 def make_view(*, image: np.ndarray, depth_z: np.ndarray | None, valid: np.ndarray | None,
               non_ambiguous: np.ndarray | None, K: np.ndarray, world_from_cam: np.ndarray,
               is_metric: bool, is_synthetic: bool, dataset: str, scene: str, frame: str,
-              colour: np.ndarray | None = None, bgr: bool = False) -> dict:
+              bgr: bool = False) -> dict:
     """One unbatched view dict from arrays already cropped and resized to the output size.
 
     Args:
@@ -90,7 +75,6 @@ def make_view(*, image: np.ndarray, depth_z: np.ndarray | None, valid: np.ndarra
         non_ambiguous: (H, W) bool, or None (then all true).
         K: (3, 3) pinhole pixels for this H x W image, centre-at-integer.
         world_from_cam: (4, 4) camera-to-world, OpenCV axes.
-        colour: optional (3, 4) photometric colour map for ``normalise_image``.
     """
     h, w = image.shape[:2]
     has_depth = depth_z is not None
@@ -106,7 +90,7 @@ def make_view(*, image: np.ndarray, depth_z: np.ndarray | None, valid: np.ndarra
             raise ValueError(f"{name} is {a.shape}, image is {(h, w)}")
     depth_z = np.where(valid, depth_z, 0).astype(np.float32)
     return {
-        "img": normalise_image(image, colour, bgr=bgr),
+        "img": normalise_image(image, bgr=bgr),
         "depth_z": torch.from_numpy(depth_z),
         "valid_mask": torch.from_numpy(np.ascontiguousarray(valid, dtype=bool)),
         "non_ambiguous_mask": torch.from_numpy(np.ascontiguousarray(non_ambiguous, dtype=bool)),
