@@ -55,7 +55,7 @@ def speed(n: int, width: int, height: int, threads: list[int], repeats: int) -> 
     print(f"  per-pair reference (numpy, {n * n} pairs):       {t_ref:8.2f} s")
     for k in threads:
         t_fast, fast = timed(lambda: covisibility_matrix(views, ABS_TOL_M, REL_TOL, cpu_threads=k), repeats)
-        print(f"  tiled scorer, {k} thread(s), best of {repeats}:        {t_fast:8.2f} s   "
+        print(f"  tiled scorer, {k} thread(s) over targets, best of {repeats}: {t_fast:6.2f} s   "
               f"{t_ref / t_fast:6.1f}x faster   max |fast - reference| = {np.abs(fast - ref).max():.2e}")
     nonzero = int((ref > 0).sum() - n)
     print(f"  scene: {nonzero} of {n * (n - 1)} off-diagonal pairs overlap; C[0,1] = {ref[0, 1]:.3f}, "
@@ -66,7 +66,7 @@ def memory_child(n: int, width: int, height: int) -> None:
     views = orbit_out_views(n, width, height)
     before = rss_mb()
     t0 = time.perf_counter()
-    covisibility_matrix(views, ABS_TOL_M, REL_TOL)
+    covisibility_matrix(views, ABS_TOL_M, REL_TOL, cpu_threads=2)
     seconds = time.perf_counter() - t0
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3
     depth_mb = n * width * height * 4 / 1e6
@@ -77,7 +77,7 @@ def memory_child(n: int, width: int, height: int) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=200)
-    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to time")
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="scorer thread counts to time")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--memory-frames", type=int, default=1000)
     ap.add_argument("--memory-child", action="store_true", help=argparse.SUPPRESS)

@@ -31,7 +31,7 @@ from datasets import covis
 from datasets import format as fmt
 from datasets.reader import ShardDataset
 
-from .core import View, covisibility_matrix, to_working_resolution, tolerance
+from .core import View, available_cpus, covisibility_matrix, to_working_resolution, tolerance
 
 ALGORITHM_VERSION = 1
 """Bump when the scores change for the same inputs and parameters."""
@@ -62,7 +62,8 @@ def scene_params(params: Params, ds: ShardDataset, scene: str) -> dict:
             "is_metric": bool(entry["is_metric"]), "input_sha1": hashlib.sha1(frames.encode()).hexdigest()}
 
 
-def compute_scene(ds: ShardDataset, scene: str, params: Params, device: str) -> covis.SceneCovisibility:
+def compute_scene(ds: ShardDataset, scene: str, params: Params, device: str,
+                  cpu_threads: int | None = None) -> covis.SceneCovisibility:
     """Score one scene; data that cannot be scored gives an 'unavailable' result with the reason."""
     info = ds.scene(scene)
     wanted = scene_params(params, ds, scene)
@@ -84,7 +85,7 @@ def compute_scene(ds: ShardDataset, scene: str, params: Params, device: str) -> 
             views.append(to_working_resolution(f.depth, f.valid, f.K, f.world_from_cam, params.resolution))
     abs_tol, rel_tol = tolerance(info.is_metric, views, params.abs_tol_m, params.rel_tol,
                                  params.temperature_m, params.nonmetric_median_depth_m)
-    matrix = covisibility_matrix(views, abs_tol, rel_tol, device=device)
+    matrix = covisibility_matrix(views, abs_tol, rel_tol, device=device, cpu_threads=cpu_threads)
     missing = sum(v.depth is None for v in views)
     note = f"{missing} of {len(views)} frames have no depth: their rows and columns are NaN" if missing else ""
     return covis.SceneCovisibility(scene, info.frame_names, matrix, dict(wanted, abs_tol_scene_units=abs_tol),
@@ -99,11 +100,11 @@ def is_done(path: str, wanted: dict) -> bool:
 
 def _job(job) -> tuple[str, str, str]:
     """Worker: compute and write one scene. Returns (scene, status or 'failed', message)."""
-    folder, scene, params, device = job
+    folder, scene, params, device, cpu_threads = job
     ds = ShardDataset(folder)
     path = covis.scene_path(folder, ds.manifest["scenes"][scene]["key"], ds.manifest)
     try:
-        result = compute_scene(ds, scene, params, device)
+        result = compute_scene(ds, scene, params, device, cpu_threads)
     except Exception as exc:  # a bug or an I/O error: report it, keep going, write nothing
         return scene, "failed", f"{type(exc).__name__}: {exc}"
     covis.write(path, result)
@@ -147,7 +148,8 @@ def run(folder: str, params: Params = Params(), scenes: list[str] | None = None,
             summary.skipped += 1
         else:
             todo.append(scene)
-    jobs = [(folder, s, params, device) for s in todo]
+    threads = max(1, available_cpus() // workers)  # workers x threads = the CPUs we may use
+    jobs = [(folder, s, params, device, threads) for s in todo]
     bar = tqdm(total=len(jobs), desc=ds.dataset, unit="scene", disable=not progress, dynamic_ncols=True)
     if workers > 1 and len(jobs) > 1:
         pool = multiprocessing.get_context("spawn").Pool(min(workers, len(jobs)))

@@ -25,6 +25,8 @@ scores differ by at most a pixel of round-off at a boundary.
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,6 +55,14 @@ class View:
     depth: np.ndarray | None
     K: np.ndarray
     world_from_cam: np.ndarray
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on (affinity / cgroup cpusets respected where the OS says)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
 
 
 def working_size(width: int, height: int, resolution: int) -> tuple[int, int]:
@@ -188,77 +198,88 @@ def _count_batch(z, row_terms, col_terms, shift, width: int, height: int, depth_
 
 def covisibility_matrix(views: list[View], abs_tol: float, rel_tol: float, device="cpu",
                         tile: int = TILE_PX, batch_pixel_pairs: int = BATCH_PIXEL_PAIRS,
-                        cpu_threads: int | None = 1) -> np.ndarray:
+                        cpu_threads: int | None = None) -> np.ndarray:
     """(N, N) float32 covisibility of ``views`` (see the module docstring for the definition).
 
     abs_tol is in the depth's units; rel_tol is a fraction of the point's depth in the target.
     Rows and columns of frames without depth are NaN (unknown, not zero). A frame with depth but no
     valid pixel has a zero row (diagonal included) and a zero column.
 
-    cpu_threads: torch intra-op threads while scoring (restored after; None keeps torch's setting).
-    One is the default because the batches are small: on a shared or busy machine two threads
-    measured 5-10x slower than one (every op waits for the slower core); run scenes in parallel
-    processes instead (``--workers``).
+    cpu_threads: on the CPU, how many targets are scored at once, each by single-threaded torch ops
+    (torch's intra-op threading is switched off meanwhile, then restored); None = the CPUs this
+    process may use. Threads over targets do not wait for each other after every small op, which
+    torch's own threads do: on a busy machine those measured 5-10x slower than one thread.
     """
-    previous = torch.get_num_threads()
-    if cpu_threads:
-        torch.set_num_threads(cpu_threads)
-    try:
-        return _covisibility_matrix(views, abs_tol, rel_tol, torch.device(device), tile, batch_pixel_pairs)
-    finally:
-        torch.set_num_threads(previous)
-
-
-def _covisibility_matrix(views, abs_tol, rel_tol, device, tile, batch_pixel_pairs) -> np.ndarray:
     if not 0 <= rel_tol < 1 or abs_tol < 0:
         raise ValueError(f"tolerances must be abs >= 0 and 0 <= rel < 1, got {abs_tol}, {rel_tol}")
+    device = torch.device(device)
     n = len(views)
     valid_counts = np.array([int((v.depth > 0).sum()) if v.depth is not None else 0 for v in views])
     live = [i for i in range(n) if valid_counts[i] > 0]
-
-    counts = torch.zeros(n * n, dtype=torch.int64, device=device)
+    counts = np.zeros((n, n), np.int64)
     if len(live) > 1:
-        tiles = _tiles(views, live, tile, device)
-        pix_from_world, world_from_pix, centre = _camera_tables(views, live)
-        steps = np.arange(tile, dtype=np.float64)
-        # Slack for float32 round-off in the pixel test, relative to the scene's size.
-        slack = _CULL_MARGIN * (max(float(views[j].depth.max()) for j in live) + np.abs(centre).max()
-                                + np.abs(tiles.centre).max())
-
-        def to(x, dtype=torch.float32):
-            return torch.from_numpy(np.ascontiguousarray(x)).to(device=device, dtype=dtype)
-
-        per_batch = max(1, batch_pixel_pairs // (tile * tile))
-        for j in live:  # one target at a time: its depth stays in cache, memory stays O(tiles)
-            t_all = _tiles_seen_by(tiles, views[j], j, abs_tol, rel_tol, slack)
-            if not len(t_all):
-                continue
-            h, w = views[j].depth.shape
-            padded = np.full((h + 2, w + 2), np.nan, np.float32)
-            padded[1:-1, 1:-1] = np.where(views[j].depth > 0, views[j].depth, np.nan)
-            depth_padded = to(padded.ravel())
-            # Per-pair projection terms for every tile this target sees, converted once.
-            i_all = tiles.frame[t_all]
-            A = pix_from_world[j] @ world_from_pix[i_all]                                  # (B, 3, 3)
-            shift = to(((centre[i_all] - centre[j]) @ pix_from_world[j].T).T[:, :, None, None])
-            cols = to((A[:, :, 0, None] * (tiles.origin[t_all, 0, None] + steps)[:, None, :])
-                      .transpose(1, 0, 2)[:, :, None, :])                                   # (3, B, 1, S)
-            rows = to((A[:, :, 1, None] * (tiles.origin[t_all, 1, None] + steps)[:, None, :] + A[:, :, 2, None])
-                      .transpose(1, 0, 2)[..., None])                                       # (3, B, S, 1)
-            t_dev, dest = to(t_all, torch.int64), to(i_all * n + j, torch.int64)
-            for a in range(0, len(t_all), per_batch):
-                b = slice(a, a + per_batch)
-                got = _count_batch(torch.index_select(tiles.depth, 0, t_dev[b]), rows[:, b], cols[:, b],
-                                   shift[:, b], w, h, depth_padded, abs_tol, rel_tol)
-                counts.index_add_(0, dest[b], got)
-
-    counts = counts.reshape(n, n).cpu().numpy().astype(np.float64)
+        scorer = _TargetScorer(views, live, abs_tol, rel_tol, device, tile, batch_pixel_pairs)
+        previous = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            threads = cpu_threads or available_cpus()
+            if device.type == "cpu" and threads > 1:
+                with ThreadPoolExecutor(threads) as pool:
+                    results = list(pool.map(scorer, live))
+            else:
+                results = [scorer(j) for j in live]
+        finally:
+            torch.set_num_threads(previous)
+        for j, (sources, got) in zip(live, results):
+            np.add.at(counts[:, j], sources, got)
     matrix = counts / np.maximum(valid_counts[:, None], 1)
     matrix[np.diag_indices(n)] = valid_counts > 0
     no_depth = np.array([v.depth is None for v in views], bool)
     matrix[no_depth, :] = np.nan
     matrix[:, no_depth] = np.nan
     return matrix.astype(np.float32)
+
+
+class _TargetScorer:
+    """Scores every tile of the other frames against one target: ``scorer(j) -> (source frame, count)`` per tile."""
+
+    def __init__(self, views, live, abs_tol, rel_tol, device, tile, batch_pixel_pairs):
+        self.views, self.abs_tol, self.rel_tol, self.device = views, abs_tol, rel_tol, device
+        self.tiles = _tiles(views, live, tile, device)
+        self.pix_from_world, self.world_from_pix, self.centre = _camera_tables(views, live)
+        self.steps = np.arange(tile, dtype=np.float64)
+        self.per_batch = max(1, batch_pixel_pairs // (tile * tile))
+        # Slack for float32 round-off in the pixel test, relative to the scene's size.
+        self.slack = _CULL_MARGIN * (max(float(views[j].depth.max()) for j in live) + np.abs(self.centre).max()
+                                     + np.abs(self.tiles.centre).max())
+
+    def to(self, x, dtype=torch.float32):
+        return torch.from_numpy(np.ascontiguousarray(x)).to(device=self.device, dtype=dtype)
+
+    def __call__(self, j: int) -> tuple[np.ndarray, np.ndarray]:
+        tiles, view, to = self.tiles, self.views[j], self.to
+        t_all = _tiles_seen_by(tiles, view, j, self.abs_tol, self.rel_tol, self.slack)
+        i_all = tiles.frame[t_all]
+        if not len(t_all):
+            return i_all, np.zeros(0, np.int64)
+        h, w = view.depth.shape
+        padded = np.full((h + 2, w + 2), np.nan, np.float32)
+        padded[1:-1, 1:-1] = np.where(view.depth > 0, view.depth, np.nan)
+        depth_padded = to(padded.ravel())
+        # Per-pair projection terms for every tile this target sees, converted once.
+        A = self.pix_from_world[j] @ self.world_from_pix[i_all]                            # (B, 3, 3)
+        shift = to(((self.centre[i_all] - self.centre[j]) @ self.pix_from_world[j].T).T[:, :, None, None])
+        cols = to((A[:, :, 0, None] * (tiles.origin[t_all, 0, None] + self.steps)[:, None, :])
+                  .transpose(1, 0, 2)[:, :, None, :])                                       # (3, B, 1, S)
+        rows = to((A[:, :, 1, None] * (tiles.origin[t_all, 1, None] + self.steps)[:, None, :] + A[:, :, 2, None])
+                  .transpose(1, 0, 2)[..., None])                                           # (3, B, S, 1)
+        t_dev = to(t_all, torch.int64)
+        got = []
+        for a in range(0, len(t_all), self.per_batch):
+            b = slice(a, a + self.per_batch)
+            got.append(_count_batch(torch.index_select(tiles.depth, 0, t_dev[b]), rows[:, b], cols[:, b],
+                                    shift[:, b], w, h, depth_padded, self.abs_tol, self.rel_tol))
+        return i_all, torch.cat(got).cpu().numpy()
 
 
 def _camera_tables(views: list[View], frames: list[int]):

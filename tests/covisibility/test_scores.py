@@ -173,10 +173,10 @@ def test_matches_the_per_pair_reference():
     assert (diag[[i for i in range(12) if i not in (5, 7)]] == 1).all()
 
 
-def test_batching_and_tiling_do_not_change_scores():
+def test_batching_tiling_and_threads_do_not_change_scores():
     views = _mixed_views()
     base = covisibility_matrix(views, 0.17, 0.005)
-    for kw in ({"batch_pixel_pairs": 300}, {"tile": 5}, {"tile": 64}):
+    for kw in ({"batch_pixel_pairs": 300}, {"tile": 5}, {"tile": 64}, {"cpu_threads": 1}, {"cpu_threads": 3}):
         np.testing.assert_array_equal(covisibility_matrix(views, 0.17, 0.005, **kw), base, err_msg=str(kw))
 
 
