@@ -4,7 +4,8 @@
 2. ``python -m converters.blendedmvs`` -> shards;
 3. ``python -m datasets.validate``;
 4. ``python -m covisibility.compute`` (+ heatmaps);
-5. ``python training/train.py`` for a few steps of the tiny model, printing the loss;
+5. ``python training/train.py`` for a few steps of the tiny model, printing the loss, and
+   ``python -m training.plot`` -> the loss curve PNG;
 6. ``python -m datasets.preview`` -> contact sheet PNG and fused point cloud PLY.
 """
 
@@ -50,11 +51,12 @@ def main(argv=None) -> int:
     step("covisibility", "-m", "covisibility.compute", folder, "--plot", os.path.join(out, "covisibility"))
     step("train", "training/train.py", "--config", "tiny", "--shards", folder, "--steps", str(args.train_steps),
          "--out", os.path.join(out, "run"))
+    step("loss curve", "-m", "training.plot", os.path.join(out, "run"))
     step("preview", "-m", "datasets.preview", folder, "--out", os.path.join(out, "preview.png"),
          "--ply", os.path.join(out, "scene.ply"))
     print(f"\nDone. Shards: {folder}\nPreview: {os.path.join(out, 'preview.png')}  "
           f"Point cloud: {os.path.join(out, 'scene.ply')}\nCovisibility heatmaps: {os.path.join(out, 'covisibility')}\n"
-          f"Training run: {os.path.join(out, 'run')}")
+          f"Training run: {os.path.join(out, 'run')} (loss curve: {os.path.join(out, 'run', 'loss.png')})")
     return 0
 
 
