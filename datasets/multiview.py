@@ -146,13 +146,15 @@ def decode_frame(fields: dict[str, bytes]) -> tuple[FrameData, np.ndarray]:
 def build_views(frames: list[tuple[FrameData, np.ndarray]], target: tuple[int, int], rng: np.random.Generator,
                 config: LoaderConfig) -> list[dict]:
     """Crop, resize and augment ``decode_frame`` results into view dicts (``datasets.views``) of size ``target`` (W, H)."""
+    # Photometric draws come from their own stream, so switching augmentation off keeps the same crops.
+    photo_rng = np.random.default_rng(rng.integers(2**63))
     out = []
     for fr, bgr in frames:
         h, w = bgr.shape[:2]
         plan = plan_crop((w, h), target, rng, max_zoom=config.max_zoom, jitter=config.jitter_crop)
         image = apply_image(bgr, plan)
         if config.augment is not None:
-            image = config.augment(image, rng, bgr=True)
+            image = config.augment(image, photo_rng, bgr=True)
         depth = valid = None
         if fr.depth is not None:
             depth = apply_nearest(fr.depth, plan)

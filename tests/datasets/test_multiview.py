@@ -196,3 +196,17 @@ def test_nearest_crop_equals_resize_then_crop():
         p = plan_crop((64, 48), tgt, rng, max_zoom=0.3, jitter=True)
         (left, top), (tw, th) = p.offset, p.target
         np.testing.assert_array_equal(apply_nearest(a, p), nearest_resize(a, *p.resized)[top:top + th, left:left + tw])
+
+
+def test_augmentation_never_touches_geometry(data):
+    folder, _ = data
+    from datasets.augment import Photometric
+    strong = Photometric(p_jitter=1.0, p_grayscale=0.5, p_blur=0.5)
+    with_aug = MultiViewDataset([(folder, 6)], config(num_views=(2, 3), augment=strong))
+    without = MultiViewDataset([(folder, 6)], config(num_views=(2, 3), augment=None))
+    for i in range(len(with_aug)):
+        for a, b in zip(with_aug[i], without[i]):
+            for key in ("depth_z", "valid_mask", "non_ambiguous_mask", "K", "world_from_cam", "true_shape"):
+                assert torch.equal(a[key], b[key]), key
+            assert a["frame"] == b["frame"]
+        assert any(not torch.equal(a["img"], b["img"]) for a, b in zip(with_aug[i], without[i]))

@@ -153,3 +153,42 @@ def test_rank_from_environment(served, monkeypatch):
     monkeypatch.setenv("WORLD_SIZE", "2")
     ds = StreamingMultiView([StreamSource.from_folder(folder, base_url=url)], _config())
     assert (ds.rank, ds.world_size) == (1, 2)
+
+
+def _add_members(tar_path: str, key: str, extra: dict[str, bytes]) -> None:
+    """Rewrite a shard with ``extra`` members placed right after the members of sample ``key``."""
+    import io
+    import tarfile
+    with tarfile.open(tar_path) as tar:
+        members = [(m, tar.extractfile(m).read()) for m in tar.getmembers()]
+    last = max(i for i, (m, _) in enumerate(members) if m.name.startswith(key + "."))
+    with tarfile.open(tar_path, "w") as tar:
+        for i, (m, data) in enumerate(members):
+            tar.addfile(m, io.BytesIO(data))
+            if i == last:
+                for name, payload in extra.items():
+                    info = tarfile.TarInfo(f"{key}.{name}")
+                    info.size = len(payload)
+                    tar.addfile(info, io.BytesIO(payload))
+
+
+def test_pipe_urls_and_unknown_members_never_unpickled(served, tmp_path):
+    folder, _ = served
+    local = str(tmp_path / "copy")
+    shutil.copytree(folder, local)
+    marker = tmp_path / "unpickled"
+    # a pickle that creates ``marker`` when loaded: builtins.open(marker, "w")
+    payload = f"cbuiltins\nopen\n(S'{marker}'\nS'w'\ntR.".encode()
+    manifest = ShardDataset(local).manifest
+    first = manifest["shards"][0]["name"]
+    scene = manifest["shards"][0]["scenes"][0]
+    key = f"{manifest['scenes'][scene]['key']}__{manifest['scenes'][scene]['frames'][0][1]}"
+    _add_members(os.path.join(local, first), key, {"evil.pickle": payload, "extra.pyd": payload, "x.pth": payload})
+    src = StreamSource(urls=[f"pipe:cat {os.path.join(local, s['name'])}" for s in manifest["shards"]], folder=local)
+    ds = StreamingMultiView([src], _config(), images_per_batch=4, rank=0, world_size=1)
+    batches = list(ds)
+    assert batches and not marker.exists()
+    assert ds.stats["corrupt"] == 0
+    import pickle
+    pickle.loads(payload).close()  # the payload is live: unpickling it would have left the marker
+    assert marker.exists()
