@@ -1,6 +1,6 @@
 """Multi-view loader throughput: views per second per worker at 518 px, against decoding alone.
 
-    python -m benchmarks.loader_throughput [--width 768 --height 576 --scenes 2 --frames 24 --items 60]
+    python benchmarks/loader_throughput.py [--width 768 --height 576 --scenes 2 --frames 24 --items 30]
 
 Builds a fake BlendedMVS tree at native BlendedMVS size, converts it, writes a banded covisibility
 matrix, then times in one process (one worker):
@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import sys
 import tempfile
 import time
 
@@ -30,13 +31,15 @@ import cv2
 import numpy as np
 import torch
 
-from converters.blendedmvs import BlendedMVSConverter, BlendedMVSConfig
-from converters import driver
-from converters.fakes import blendedmvs as fake
-from datasets import covis, io
-from datasets.multiview import LoaderConfig, MultiViewDataset
-from datasets.reader import ShardDataset
-from datasets.streaming import StreamingMultiView, StreamSource
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from converters import driver  # noqa: E402
+from converters.blendedmvs import BlendedMVSConfig, BlendedMVSConverter  # noqa: E402
+from converters.fakes import blendedmvs as fake  # noqa: E402
+from datasets import covis, io  # noqa: E402
+from datasets.multiview import LoaderConfig, MultiViewDataset  # noqa: E402
+from datasets.reader import ShardDataset  # noqa: E402
+from datasets.streaming import StreamingMultiView, StreamSource  # noqa: E402
 
 
 def build(root: str, width: int, height: int, n_scenes: int, n_frames: int) -> str:
