@@ -192,3 +192,17 @@ def test_pipe_urls_and_unknown_members_never_unpickled(served, tmp_path):
     import pickle
     pickle.loads(payload).close()  # the payload is live: unpickling it would have left the marker
     assert marker.exists()
+
+
+def test_set_epoch_reaches_persistent_workers(served):
+    folder, url = served
+    src = StreamSource.from_folder(folder, base_url=url)
+    ds = StreamingMultiView([src], _config(), images_per_batch=6, rank=0, world_size=1)
+    loader = torch.utils.data.DataLoader(ds, batch_size=None, num_workers=2, persistent_workers=True)
+    key = lambda bs: [(v["scene"], v["frame"]) for views in bs for v in views]  # noqa: E731
+    epoch0 = key(list(loader))
+    ds.set_epoch(1)
+    epoch1 = key(list(loader))
+    fresh = StreamingMultiView([src], _config(), images_per_batch=6, rank=0, world_size=1)
+    fresh.set_epoch(1)
+    assert epoch1 != epoch0 and epoch1 == key(_load(fresh, workers=2))
