@@ -225,13 +225,13 @@ def covisibility_matrix(views: list[View], abs_tol: float, rel_tol: float, devic
             threads = cpu_threads or available_cpus()
             if device.type == "cpu" and threads > 1:
                 with ThreadPoolExecutor(threads) as pool:
-                    results = list(pool.map(scorer, live))
+                    for j, column in zip(live, pool.map(scorer, live)):  # consumed as they finish
+                        counts[:, j] = column
             else:
-                results = [scorer(j) for j in live]
+                for j in live:
+                    counts[:, j] = scorer(j)
         finally:
             torch.set_num_threads(previous)
-        for j, (sources, got) in zip(live, results):
-            np.add.at(counts[:, j], sources, got)
     matrix = counts / np.maximum(valid_counts[:, None], 1)
     matrix[np.diag_indices(n)] = valid_counts > 0
     no_depth = np.array([v.depth is None for v in views], bool)
@@ -241,7 +241,7 @@ def covisibility_matrix(views: list[View], abs_tol: float, rel_tol: float, devic
 
 
 class _TargetScorer:
-    """Scores every tile of the other frames against one target: ``scorer(j) -> (source frame, count)`` per tile."""
+    """Scores the other frames against one target: ``scorer(j)`` -> (N,) passing pixels per source frame."""
 
     def __init__(self, views, live, abs_tol, rel_tol, device, tile, batch_pixel_pairs):
         self.views, self.abs_tol, self.rel_tol, self.device = views, abs_tol, rel_tol, device
@@ -256,12 +256,12 @@ class _TargetScorer:
     def to(self, x, dtype=torch.float32):
         return torch.from_numpy(np.ascontiguousarray(x)).to(device=self.device, dtype=dtype)
 
-    def __call__(self, j: int) -> tuple[np.ndarray, np.ndarray]:
+    def __call__(self, j: int) -> np.ndarray:
         tiles, view, to = self.tiles, self.views[j], self.to
         t_all = _tiles_seen_by(tiles, view, j, self.abs_tol, self.rel_tol, self.slack)
         i_all = tiles.frame[t_all]
         if not len(t_all):
-            return i_all, np.zeros(0, np.int64)
+            return np.zeros(len(self.views), np.int64)
         h, w = view.depth.shape
         padded = np.full((h + 2, w + 2), np.nan, np.float32)
         padded[1:-1, 1:-1] = np.where(view.depth > 0, view.depth, np.nan)
@@ -279,7 +279,7 @@ class _TargetScorer:
             b = slice(a, a + self.per_batch)
             got.append(_count_batch(torch.index_select(tiles.depth, 0, t_dev[b]), rows[:, b], cols[:, b],
                                     shift[:, b], w, h, depth_padded, self.abs_tol, self.rel_tol))
-        return i_all, torch.cat(got).cpu().numpy()
+        return np.bincount(i_all, weights=torch.cat(got).cpu().numpy(), minlength=len(self.views)).astype(np.int64)
 
 
 def _camera_tables(views: list[View], frames: list[int]):
