@@ -13,9 +13,10 @@ bounding sphere of its 3D points. A (tile, target) pair is computed only if the 
 inside of the target's frustum (four side planes, z > 0) and the depth band where agreement is
 possible, ``[(dmin - abs)/(1 + rel), (dmax + abs)/(1 - rel)]`` of the target's valid depths. A tile
 whose sphere fails any of these has no point that can pass, so the culling is exact, not a
-heuristic: it never changes a score. Targets are visited one at a time (its depth map stays in
-cache) and the tiles it may see are scored in batches of a bounded number of pixel-pairs, so memory
-is O(N x h x w) for the tiles plus one batch, never O(N^2 x h x w).
+heuristic: it never changes a score. Each target is scored on its own (its depth map stays in
+cache; on the CPU several targets run at once in threads) and the tiles it may see are scored in
+batches of a bounded number of pixel-pairs, so memory is O(N x h x w) for the tiles plus one batch
+per thread, never O(N^2 x h x w).
 
 Precision: cameras are composed in float64 into one 3x3 + 3 map per (source, target) pair, the
 per-pixel work is float32; against the float64 per-pair reference (``covisibility.reference``)
