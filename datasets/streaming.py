@@ -87,8 +87,9 @@ def distributed_rank() -> tuple[int, int]:
 class _Chunk:
     """Buffered raw frames of one scene: [(frame name, fields)], in stream order."""
 
-    def __init__(self, scene: str, frames: list[tuple[str, dict]]):
+    def __init__(self, scene: str, frames: list[tuple[str, dict]], shard_number: int = 0):
         self.scene, self.frames, self.visits = scene, frames, 0
+        self.shard_number = shard_number  # how many shards this stream had opened when it was read
 
 
 class StreamingMultiView(torch.utils.data.IterableDataset):
@@ -148,7 +149,7 @@ class StreamingMultiView(torch.utils.data.IterableDataset):
         """Scene visits of one source: ``_Chunk`` of at most ``max_buffered_frames`` frames."""
         urls = self.worker_shards(source_index, worker, n_workers, epoch)
         scene, frames = None, []
-        for url in urls:
+        for shard_number, url in enumerate(urls, 1):
             for sample in wds.raw_samples([url], handler=self._skip, nodesplitter=None, workersplitter=None):
                 fields = wds.sample_fields(sample)
                 try:
@@ -160,12 +161,12 @@ class StreamingMultiView(torch.utils.data.IterableDataset):
                 if self.config.split is not None and split != self.config.split:
                     continue
                 if frames and (this_scene != scene or len(frames) >= self.max_buffered_frames):
-                    yield _Chunk(scene, frames)
+                    yield _Chunk(scene, frames, shard_number)
                     frames = []
                 scene = this_scene
                 frames.append((name, fields))
             if frames:  # after the shuffle the next shard is usually another scene's: end the visit
-                yield _Chunk(scene, frames)
+                yield _Chunk(scene, frames, shard_number)
                 scene, frames = None, []
 
     # -- view sets ----------------------------------------------------------------------------
@@ -206,6 +207,11 @@ class StreamingMultiView(torch.utils.data.IterableDataset):
             quota = len(range(worker, self.batches_per_epoch, n_workers))
         skip = len(range(worker, start_step, n_workers))
 
+        # A looping or resampled stream whose shards give no usable view set for a whole pass over
+        # its shards would spin forever: such a source is dropped with an error instead.
+        last_success = [0] * len(self.sources)
+        dry_after = [len(s.urls) + 1 for s in self.sources]
+
         def next_set(k):
             """(source, chunk, frame indices) of the next view set, or None when every source ran dry."""
             while live:
@@ -218,9 +224,16 @@ class StreamingMultiView(torch.utils.data.IterableDataset):
                         if chunk is None:
                             live.remove(s)
                             break
+                    if chunk.shard_number - last_success[s] > dry_after[s]:
+                        log.error("source %d: %d shards in a row gave no usable %d-view set; dropping it "
+                                  "this epoch", s, chunk.shard_number - last_success[s], k)
+                        self.stats["dry_sources"] += 1
+                        live.remove(s)
+                        break
                     chunk.visits += 1
                     idx = self._choose(scene_sources[s], chunk, k, walk_rng)
                     if idx is not None:
+                        last_success[s] = chunk.shard_number
                         return s, chunk, idx
                     chunk.visits = self.sets_per_visit  # this visit cannot give k views: move on
                     self.stats["short_visits"] += 1

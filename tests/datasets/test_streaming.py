@@ -206,3 +206,16 @@ def test_set_epoch_reaches_persistent_workers(served):
     fresh = StreamingMultiView([src], _config(), images_per_batch=6, rank=0, world_size=1)
     fresh.set_epoch(1)
     assert epoch1 != epoch0 and epoch1 == key(_load(fresh, workers=2))
+
+
+@pytest.mark.parametrize("resampled", [False, True])
+def test_a_source_that_never_gives_a_view_set_ends_instead_of_spinning(served, resampled, caplog):
+    folder, _ = served
+    src = StreamSource.from_folder(folder)
+    # 8 views from scenes of 6 frames: no visit can ever succeed.
+    cfg = LoaderConfig(split=None, resolutions=RES, num_views=(8, 8), min_overlap=0.5)
+    ds = StreamingMultiView([src], cfg, images_per_batch=8, rank=0, world_size=1, resampled=resampled,
+                            batches_per_epoch=3)
+    with caplog.at_level(logging.ERROR):
+        assert list(ds) == []
+    assert ds.stats["dry_sources"] == 1 and "no usable 8-view set" in caplog.text
