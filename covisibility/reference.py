@@ -2,6 +2,7 @@
 
 Same definition as ``covisibility.core`` (see its docstring), written the obvious way: a Python loop
 over every ordered pair, numpy float64 over the source's valid pixels, no culling, no batching.
+Pinhole intrinsics without skew (``datasets.geometry.project``), which is all the tests generate.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Generated camera rigs with known covisibility structure (tests, benchmark, demo).
+"""Generated camera rigs with known covisibility structure (tests and the benchmark).
 
 ``orbit_out_views`` reproduces the scene the public implementation was measured on: cameras on a
 small circle in the analytic room looking outward, heading 360 deg * i / N, a few degrees of pitch

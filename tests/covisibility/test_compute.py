@@ -91,6 +91,22 @@ def test_parts_are_disjoint_and_cover_everything(dataset):
     assert compute.select_scenes(["c", "a", "b"], None, 1, 2) == ["b"]
 
 
+def test_a_crashing_scene_is_reported_and_the_others_are_written(dataset, monkeypatch):
+    real = compute.compute_scene
+
+    def broken(ds, scene, *a, **kw):
+        if scene == "scene 1":
+            raise RuntimeError("disk on fire")
+        return real(ds, scene, *a, **kw)
+
+    monkeypatch.setattr(compute, "compute_scene", broken)
+    s = compute.run(dataset, progress=False)
+    assert (s.computed, s.failed) == (2, 1) and "1 failed" in s.line()
+    assert len(_files(dataset)) == 2  # nothing written for the failed scene: the next run retries it
+    monkeypatch.setattr(compute, "compute_scene", real)
+    assert compute.run(dataset, progress=False).computed == 1
+
+
 def test_workers_give_the_same_files(tmp_path, dataset):
     other = write_dataset(str(tmp_path / "other"), _scenes())
     compute.run(dataset, progress=False)
