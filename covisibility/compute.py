@@ -213,10 +213,12 @@ def main(argv=None) -> int:
                     help="the I-th of N disjoint scene partitions (job arrays)")
     ap.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     ap.add_argument("--resolution", type=int, default=d.resolution, help="working long side, px (no upsampling)")
-    ap.add_argument("--abs-tol-m", type=float, default=d.abs_tol_m)
-    ap.add_argument("--rel-tol", type=float, default=d.rel_tol)
-    ap.add_argument("--temperature-m", type=float, default=d.temperature_m)
-    ap.add_argument("--nonmetric-median-depth-m", type=float, default=d.nonmetric_median_depth_m)
+    ap.add_argument("--abs-tol-m", type=float, default=d.abs_tol_m, help="absolute depth tolerance, m")
+    ap.add_argument("--rel-tol", type=float, default=d.rel_tol, help="relative depth tolerance (fraction of depth)")
+    ap.add_argument("--temperature-m", type=float, default=d.temperature_m,
+                    help="MapAnything's temperature: adds ln(2) x this to the absolute tolerance, m")
+    ap.add_argument("--nonmetric-median-depth-m", type=float, default=d.nonmetric_median_depth_m,
+                    help="non-metric scenes are scored as if their median depth were this, m")
     ap.add_argument("--plot", metavar="DIR", default=None, help="write a heatmap PNG per scene under DIR/<dataset>/")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
