@@ -133,7 +133,8 @@ def decode_frame(fields: dict[str, bytes]) -> tuple[FrameData, np.ndarray]:
     OpenCV's BGR order: resizing does not care about channel order, and ``normalise_image`` reads
     the planes in RGB order for free, which saves the RGB copy of a full-size frame.
     """
-    frame = decode_fields(fields, decode_image=False)
+    # valid.png is skipped: the format guarantees valid == (depth > 0) (the validator checks it).
+    frame = decode_fields(fields, decode_image=False, decode_valid=False)
     name = f"image.{frame.meta.get('image_format', 'jpg')}"
     if name not in fields:
         raise ValueError(f"sample has no {name}")
@@ -158,7 +159,7 @@ def build_views(frames: list[tuple[FrameData, np.ndarray]], target: tuple[int, i
         depth = valid = None
         if fr.depth is not None:
             depth = apply_nearest(fr.depth, plan)
-            valid = apply_nearest(fr.valid, plan) & (depth > 0)
+            valid = depth > 0
         nonamb = fr.masks.get(NONAMBIGUOUS_MASK)
         m = fr.meta
         out.append(make_view(image=image, bgr=True, depth_z=depth, valid=valid,
