@@ -158,8 +158,7 @@ def build_views(frames: list[tuple[FrameData, np.ndarray]], target: tuple[int, i
             image = config.augment(image, photo_rng, bgr=True)
         depth = valid = None
         if fr.depth is not None:
-            depth = apply_nearest(fr.depth, plan)
-            valid = depth > 0
+            depth = apply_nearest(fr.depth, plan)  # valid = depth > 0, derived in make_view
         nonamb = fr.masks.get(NONAMBIGUOUS_MASK)
         m = fr.meta
         out.append(make_view(image=image, bgr=True, depth_z=depth, valid=valid,

@@ -82,13 +82,15 @@ def make_view(*, image: np.ndarray, depth_z: np.ndarray | None, valid: np.ndarra
         depth_z = np.zeros((h, w), np.float32)
         valid = np.zeros((h, w), bool)
     elif valid is None:
-        valid = depth_z > 0
+        valid = depth_z > 0  # depth is already 0 wherever this is false: no masking pass needed
+        depth_z = np.ascontiguousarray(depth_z, dtype=np.float32)
+    else:
+        depth_z = np.where(valid, depth_z, 0).astype(np.float32)
     if non_ambiguous is None:
         non_ambiguous = np.ones((h, w), bool)
     for name, a in (("depth_z", depth_z), ("valid", valid), ("non_ambiguous", non_ambiguous)):
         if a.shape != (h, w):
             raise ValueError(f"{name} is {a.shape}, image is {(h, w)}")
-    depth_z = np.where(valid, depth_z, 0).astype(np.float32)
     return {
         "img": normalise_image(image, bgr=bgr),
         "depth_z": torch.from_numpy(depth_z),
