@@ -277,6 +277,36 @@ def _remove_other_partitionings(out_dir: str, dataset: str, of: int) -> None:
             shutil.rmtree(path, ignore_errors=True)
 
 
+def kept_shard_prefix(old_shards: list[dict], order: list[str], committed: dict[str, dict],
+                      will_appear: set[str]) -> list[dict]:
+    """The longest prefix of a part's closed shards that a fresh run would write byte for byte.
+
+    ``order`` is the part's scene order; ``committed`` the scenes in the old shards (with their
+    frame rows); ``will_appear`` the scenes that may be packed in this run (staged or to convert).
+    A scene that will not be in the output whatever happens may be skipped over; any other scene
+    out of order ends the prefix, which must also end at a scene boundary.
+    """
+    matched, pos = set(), 0
+    for sc in [sc for s in old_shards for sc in s["scenes"]]:
+        if sc in matched:
+            continue  # the same scene continuing in the next shard
+        while pos < len(order) and order[pos] != sc and order[pos] not in committed \
+                and order[pos] not in will_appear:
+            pos += 1
+        if sc not in committed or pos >= len(order) or order[pos] != sc:
+            break
+        matched.add(sc)
+        pos += 1
+    kept = []
+    for shard in old_shards:
+        if not all(sc in matched for sc in shard["scenes"]):
+            break
+        kept.append(shard)
+    while kept and any(r[2] not in {k["name"] for k in kept} for r in committed[kept[-1]["scenes"][-1]]["frames"]):
+        kept.pop()
+    return kept
+
+
 def run(converter: Converter, opts: RunOptions) -> Summary:
     """Convert (part of) a dataset; see the module docstring. Returns the run's summary."""
     t0 = time.time()
@@ -327,33 +357,12 @@ def run(converter: Converter, opts: RunOptions) -> Summary:
     attempt = {s.name for s in part_scenes if s.name not in committed and s.name not in staged
                and (wanted is None or s.name in wanted)}
 
-    # Keep the closed shards that a fresh run would write identically; dissolve the rest.
-    # A scene that will not be in the output whatever happens (not done, not staged, not
-    # attempted now) may be skipped over; anything else out of order ends the kept prefix.
-    order = [s.name for s in part_scenes]
     old_shards = old["shards"] if old else []
-    matched, pos = set(), 0
-    for sc in [sc for s in old_shards for sc in s["scenes"]]:
-        if sc in matched:
-            continue  # the same scene continuing in the next shard
-        while pos < len(order) and order[pos] != sc and order[pos] not in committed \
-                and order[pos] not in staged and order[pos] not in attempt:
-            pos += 1
-        if sc not in committed or pos >= len(order) or order[pos] != sc:
-            break
-        matched.add(sc)
-        pos += 1
-    kept = []
-    for shard in old_shards:
-        if not all(sc in matched for sc in shard["scenes"]):
-            break
-        kept.append(shard)
-    # The kept prefix must end at a scene boundary (a scene continuing in a dissolved shard goes).
-    while kept and any(r[2] not in {k["name"] for k in kept} for r in committed[kept[-1]["scenes"][-1]]["frames"]):
-        kept.pop()
+    kept = kept_shard_prefix(old_shards, [s.name for s in part_scenes], committed,
+                             will_appear=staged | attempt)
     kept_names = {k["name"] for k in kept}
     kept_scenes = {sc for k in kept for sc in k["scenes"]}
-    dissolved = [s for s in (old["shards"] if old else []) if s["name"] not in kept_names]
+    dissolved = [s for s in old_shards if s["name"] not in kept_names]
     if dissolved:
         index_path = os.path.join(out_dir, fmt.MANIFEST_NAME)
         if os.path.exists(index_path):

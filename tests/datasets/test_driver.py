@@ -211,3 +211,23 @@ def test_config_docstrings_become_cli_help(capsys):
     with pytest.raises(SystemExit):
         driver.main(BlendedMVSConverter, ["--help"])
     assert "Comma-separated PIDs to leave out" in capsys.readouterr().out
+
+
+def _shard(name, scenes):
+    return {"name": name, "scenes": scenes}
+
+
+def _entry(*shards):
+    return {"frames": [["f", "f", s, 0, 1] for s in shards]}
+
+
+def test_kept_prefix_rules():
+    committed = {"a": _entry("s0"), "b": _entry("s0", "s1"), "d": _entry("s2")}
+    shards = [_shard("s0", ["a", "b"]), _shard("s1", ["b"]), _shard("s2", ["d"])]
+    order = ["a", "b", "c", "d"]
+    # c is neither done nor attempted now: it cannot appear, so everything stays.
+    assert driver.kept_shard_prefix(shards, order, committed, set()) == shards
+    # c will be converted now: it goes between b and d, so s2 must be rewritten.
+    assert driver.kept_shard_prefix(shards, order, committed, {"c"}) == shards[:2]
+    # A scene spanning s0 and s1 cannot be cut: dropping s1 drops s0 too.
+    assert driver.kept_shard_prefix(shards[:1] + shards[2:], order, committed, set()) == []
