@@ -229,5 +229,8 @@ def test_kept_prefix_rules():
     assert driver.kept_shard_prefix(shards, order, committed, set()) == shards
     # c will be converted now: it goes between b and d, so s2 must be rewritten.
     assert driver.kept_shard_prefix(shards, order, committed, {"c"}) == shards[:2]
-    # A scene spanning s0 and s1 cannot be cut: dropping s1 drops s0 too.
-    assert driver.kept_shard_prefix(shards[:1] + shards[2:], order, committed, set()) == []
+    # A scene spanning s0 and s1 cannot be cut: when s1 must go (c now comes before d), s0 goes too.
+    spanning = {"a": _entry("s0"), "b": _entry("s0", "s1"), "d": _entry("s1")}
+    two = [_shard("s0", ["a", "b"]), _shard("s1", ["b", "d"])]
+    assert driver.kept_shard_prefix(two, order, spanning, set()) == two
+    assert driver.kept_shard_prefix(two, order, spanning, {"c"}) == []
