@@ -96,7 +96,7 @@ class MPSDConverter(Converter):
     license = "CC BY-NC-SA 4.0"
     is_metric = True
     is_synthetic = False
-    version = "1"
+    version = "2"
     config_class = MPSDConfig
     min_frames = 2
     """The driver fails (and reports) a scene with fewer valid frames."""
@@ -195,7 +195,8 @@ class MPSDConverter(Converter):
         transforms.append({"op": "scale", "what": "depth", "factor": self.config.depth_scale_m, "why": "cm to m"})
         return Frame(
             name=key, image=image, image_format=fmt, world_from_cam=invert_rigid(cam_from_world), K=K,
-            depth=depth, valid=raw > 0,
+            # 65535 is the PNG's saturated value (655.35 m), not a measurement: invalid like 0.
+            depth=depth, valid=(raw > 0) & (raw < np.iinfo(np.uint16).max),
             source_files=[self.rel(p) for p in (jpg_path, png_path, *scene_files)] + [json_file],
             transforms=transforms, extra={"image_folder": folder, "focal_normalised": float(record["focal"])},
         )

@@ -110,3 +110,15 @@ def test_opensfm_pose_is_world_to_camera_axis_angle():
 def test_intrinsics_formula():
     np.testing.assert_allclose(opensfm_intrinsics(0.8, 64, 48), [[51.2, 0, 31.5], [0, 51.2, 23.5], [0, 0, 1]])
     np.testing.assert_allclose(opensfm_intrinsics(0.8, 48, 64)[0, 0], 51.2)
+
+
+def test_saturated_depth_is_invalid(tmp_path):
+    truth = fake.write(str(tmp_path / "raw"), n_scenes=2, n_frames=2)
+    key = truth.scenes[DOTTED].frames[0].name
+    png = tmp_path / "raw" / "train" / f"{key}.png"
+    raw = io.read_png_uint16(str(png))
+    raw[:4, :4] = 65535  # the uint16 ceiling (655.35 m), not a measurement
+    png.write_bytes(io.encode_png_uint16(raw))
+    convert(MPSDConverter, str(tmp_path / "raw"), str(tmp_path / "out"))
+    f = ShardDataset(str(tmp_path / "out" / "mpsd")).read_frame(DOTTED, key)
+    assert not f.valid[:4, :4].any() and (f.depth[:4, :4] == 0).all() and f.valid[10:, 10:].all()
