@@ -27,6 +27,7 @@ import os
 from dataclasses import dataclass
 from typing import Iterator
 
+from datasets import io
 from datasets.format import Frame, SceneRef
 
 
@@ -87,6 +88,18 @@ class Converter:
             raise
         except Exception as exc:
             raise ConversionError(self.rel(path), f"{type(exc).__name__}: {exc}") from exc
+
+    def read_image_bytes(self, path: str) -> tuple[bytes, int, int]:
+        """(encoded bytes, width, height) of a JPEG/PNG, for passing through untouched.
+
+        The size comes from the header; a missing, truncated or non-image file raises a
+        ConversionError naming it.
+        """
+        with self.reading(path):
+            with open(path, "rb") as f:
+                data = f.read()
+            width, height = io.image_size(data)
+        return data, width, height
 
     def require(self, path: str) -> str:
         if not os.path.exists(path):

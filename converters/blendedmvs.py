@@ -103,10 +103,7 @@ class BlendedMVSConverter(Converter):
                 depth = io.read_pfm(pfm_path)
                 if depth.ndim != 2:
                     raise ValueError(f"depth PFM must have one channel, got shape {depth.shape}")
-            with self.reading(img_path):
-                with open(img_path, "rb") as f:
-                    image = f.read()
-                w, h = io.image_size(image)
+            image, w, h = self.read_image_bytes(img_path)
             if (w, h) != (depth.shape[1], depth.shape[0]):
                 raise ConversionError(self.rel(pfm_path), f"depth is {depth.shape[1]}x{depth.shape[0]} "
                                                           f"but the image is {w}x{h}")

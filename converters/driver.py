@@ -51,7 +51,7 @@ from datasets.encode import FrameError, encode_frame
 from datasets.format import SceneRef
 from datasets.resize import downscale_frame
 
-from .base import ConversionError, Converter, ConverterConfig
+from .base import ConversionError, Converter
 
 DEFAULT_SHARD_BYTES = 1_000_000_000
 CRASH_ENV = "MAPSHARDS_CRASH_AFTER_SCENES"  # tests: simulate a kill after packing this many scenes

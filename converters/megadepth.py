@@ -123,10 +123,7 @@ class MegaDepthConverter(Converter):
         d = scene.data
         stem = os.path.splitext(os.path.basename(img_path))[0]
         h5_path = self.path(d["scene"], d["dense"], "depths", f"{stem}.h5")
-        with self.reading(img_path):
-            with open(img_path, "rb") as f:
-                image = f.read()
-            w, h = io.image_size(image)
+        image, w, h = self.read_image_bytes(img_path)
         with self.reading(model_dir):
             K, (wu, hu) = rectified_intrinsics(im.colmap_camera, w, h)
         if abs(wu * h / hu - w) > 1.5:

@@ -139,10 +139,7 @@ class MVSSynthConverter(Converter):
                     raise ValueError(f"depth must be (H, W), got {depth.shape}")
                 if np.isnan(depth).any():
                     raise ValueError(f"{int(np.isnan(depth).sum())} NaN depth values")
-            with self.reading(img_path):
-                with open(img_path, "rb") as f:
-                    image = f.read()
-                w, h = io.image_size(image)
+            image, w, h = self.read_image_bytes(img_path)
             if (w, h) != (depth.shape[1], depth.shape[0]):
                 raise ConversionError(self.rel(exr_path), f"depth is {depth.shape[1]}x{depth.shape[0]} "
                                                           f"but the image is {w}x{h}")

@@ -35,7 +35,6 @@ import cv2
 import h5py
 import numpy as np
 
-from datasets import io
 from datasets.format import Frame, SceneRef
 from datasets.geometry import invert_rigid
 
@@ -149,10 +148,7 @@ class SpringConverter(Converter):
             for side, cam_from_world in (("left", left_from_world), ("right", right_from_world)):
                 img_path = os.path.join(seq_dir, f"frame_{side}", f"frame_{side}_{n}.png")
                 disp_path = os.path.join(seq_dir, f"disp1_{side}", f"disp1_{side}_{n}.dsp5")
-                with self.reading(img_path):
-                    with open(img_path, "rb") as f:
-                        image = f.read()
-                    w, h = io.image_size(image)
+                image, w, h = self.read_image_bytes(img_path)
                 with self.reading(disp_path):
                     with h5py.File(disp_path, "r") as f:
                         if "disparity" not in f:

@@ -3,10 +3,8 @@ import os
 import numpy as np
 import pytest
 
-from converters import driver
 from converters.blendedmvs import BlendedMVSConverter, parse_cam_txt
 from converters.fakes import blendedmvs as fake
-from datasets.reader import ShardDataset
 
 from .harness import ConverterTestCase, convert
 
