@@ -41,6 +41,7 @@ import time
 import traceback
 from typing import Iterator
 
+import OpenEXR
 from tqdm import tqdm
 
 from datasets import format as fmt
@@ -310,6 +311,10 @@ def kept_shard_prefix(old_shards: list[dict], order: list[str], committed: dict[
 def run(converter: Converter, opts: RunOptions) -> Summary:
     """Convert (part of) a dataset; see the module docstring. Returns the run's summary."""
     t0 = time.time()
+    # One process with ZIP depth: let OpenEXR compress a depth map's line blocks on every core
+    # (same bytes; ZIP is most of a frame's cost: measured 35 -> 60 frames/s on 2 cores). zstd and
+    # none got slower with OpenEXR's thread pool, and worker processes stay single-threaded.
+    OpenEXR.set_global_thread_count((os.cpu_count() or 1) if opts.workers <= 1 and opts.depth_compression == "zip" else 0)
     name = converter.name
     out_dir = os.path.join(opts.out, name)
     os.makedirs(out_dir, exist_ok=True)
