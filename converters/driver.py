@@ -310,11 +310,19 @@ def kept_shard_prefix(old_shards: list[dict], order: list[str], committed: dict[
 
 def run(converter: Converter, opts: RunOptions) -> Summary:
     """Convert (part of) a dataset; see the module docstring. Returns the run's summary."""
-    t0 = time.time()
     # One process with ZIP depth: let OpenEXR compress a depth map's line blocks on every core
     # (same bytes; ZIP is most of a frame's cost: measured 35 -> 60 frames/s on 2 cores). zstd and
     # none got slower with OpenEXR's thread pool, and worker processes stay single-threaded.
+    threads = OpenEXR.global_thread_count()
     OpenEXR.set_global_thread_count((os.cpu_count() or 1) if opts.workers <= 1 and opts.depth_compression == "zip" else 0)
+    try:
+        return _run(converter, opts)
+    finally:
+        OpenEXR.set_global_thread_count(threads)  # process-wide: leave it as the caller had it
+
+
+def _run(converter: Converter, opts: RunOptions) -> Summary:
+    t0 = time.time()
     name = converter.name
     out_dir = os.path.join(opts.out, name)
     os.makedirs(out_dir, exist_ok=True)
