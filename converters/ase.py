@@ -117,32 +117,50 @@ def ase_camera(width: int, height: int) -> Fisheye624:
         width / CALIBRATION_SIZE_PX, width, height)
 
 
-def bilinear_range_to_z(range_m: np.ndarray, source_valid: np.ndarray, map_x: np.ndarray, map_y: np.ndarray,
-                        rays: np.ndarray, edge_rel: float) -> tuple[np.ndarray, np.ndarray]:
-    """Sample a range image (H, W) at sub-pixel (map_x, map_y) and turn it into z-depth along ``rays``.
+class RangeToZ:
+    """Bilinear sampling of a range image at fixed sub-pixel positions, turned into z-depth.
+
+    Everything that depends only on the camera (corner indices, bilinear weights, ray lengths) is
+    computed once here; per frame only the four corner gathers and a weighted sum remain.
 
     Args:
-        range_m: source distances along each source pixel's ray, metres. source_valid: (H, W) bool.
         map_x, map_y: (h, w) source positions of the target pixels (pixel centres at integers).
+        source_shape: (H, W) of the range images.
         rays: (h, w, 3) target rays with z = 1, in the camera frame the source ranges are measured in.
-        edge_rel: neighbourhoods whose (max - min) / min range exceeds this are not interpolated.
-    Returns:
-        z-depth (h, w) float32 (0 where invalid) and the valid mask.
     """
-    H, W = range_m.shape
-    x0, y0 = np.floor(map_x).astype(np.int64), np.floor(map_y).astype(np.int64)
-    fx, fy = map_x - x0, map_y - y0
-    inside = (x0 >= 0) & (y0 >= 0) & (x0 + 1 < W) & (y0 + 1 < H)
-    xs, ys = np.clip(x0, 0, W - 2), np.clip(y0, 0, H - 2)
-    corners = [(ys, xs), (ys, xs + 1), (ys + 1, xs), (ys + 1, xs + 1)]
-    r = np.stack([range_m[c] for c in corners])
-    ok = inside & np.stack([source_valid[c] for c in corners]).all(axis=0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ok &= (r.max(axis=0) - r.min(axis=0)) <= edge_rel * r.min(axis=0)
-    weights = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])
-    ray_range = (weights * r).sum(axis=0)
-    z = np.where(ok, ray_range / np.linalg.norm(rays, axis=-1), 0).astype(np.float32)
-    return z, ok
+
+    def __init__(self, map_x: np.ndarray, map_y: np.ndarray, source_shape: tuple[int, int], rays: np.ndarray):
+        H, W = source_shape
+        map_x, map_y = np.asarray(map_x, np.float64), np.asarray(map_y, np.float64)
+        x0, y0 = np.floor(map_x).astype(np.int64), np.floor(map_y).astype(np.int64)
+        fx, fy = map_x - x0, map_y - y0
+        self.inside = (x0 >= 0) & (y0 >= 0) & (x0 + 1 < W) & (y0 + 1 < H)
+        base = np.clip(y0, 0, H - 2) * W + np.clip(x0, 0, W - 2)
+        self.corners = [base, base + 1, base + W, base + W + 1]
+        self.weights = [(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy]
+        self.inv_ray_length = 1.0 / np.linalg.norm(rays, axis=-1)
+        self.shape = (H, W)
+
+    def __call__(self, range_m: np.ndarray, source_valid: np.ndarray, edge_rel: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """z-depth (h, w) float32 (0 where invalid) and the valid mask.
+
+        Args:
+            range_m: (H, W) distances along each source pixel's ray, metres. source_valid: (H, W) bool.
+            edge_rel: a 2x2 neighbourhood whose (max - min) / min range exceeds this is not interpolated.
+        """
+        if range_m.shape != self.shape:
+            raise ValueError(f"range image is {range_m.shape}, the sampler was built for {self.shape}")
+        flat, valid = range_m.ravel(), source_valid.ravel()
+        r = [flat.take(c) for c in self.corners]
+        ok = self.inside & valid.take(self.corners[0]) & valid.take(self.corners[1]) & \
+            valid.take(self.corners[2]) & valid.take(self.corners[3])
+        lo = np.minimum(np.minimum(r[0], r[1]), np.minimum(r[2], r[3]))
+        hi = np.maximum(np.maximum(r[0], r[1]), np.maximum(r[2], r[3]))
+        ok &= (hi - lo) <= edge_rel * lo
+        ray_range = r[0] * self.weights[0] + r[1] * self.weights[1] + r[2] * self.weights[2] + r[3] * self.weights[3]
+        z = np.where(ok, ray_range * self.inv_ray_length, 0).astype(np.float32)
+        return z, ok
 
 
 class ASEConverter(Converter):
@@ -171,7 +189,7 @@ class ASEConverter(Converter):
         if images[-1][0] >= len(poses):
             raise ConversionError(self.rel(traj_path), f"{len(poses)} pose rows but an image has index "
                                                        f"{images[-1][0]}; rows pair with images by index")
-        geometry = None
+        geometry = sampler = None
         for index, image_name in images:
             img_path = self.path(scene.name, "rgb", image_name)
             depth_path = self.path(scene.name, "depth", f"depth{index:07d}.png")
@@ -187,12 +205,13 @@ class ASEConverter(Converter):
             if geometry is None or geometry[0] != (w, h):
                 with self.reading(img_path):
                     geometry = ((w, h), *self.undistortion(w, h))
+                sampler = None
             _, maps, rays, in_lens = geometry
+            if sampler is None or sampler.shape != range_mm.shape:
+                sampler = RangeToZ(maps.map_x, maps.map_y, range_mm.shape, rays)
             world_from_device, stamp = poses[index]
             source_valid = ~np.isin(range_mm, INVALID_RANGE_MM)
-            depth, valid = bilinear_range_to_z(range_mm.astype(np.float64) * 1e-3, source_valid,
-                                               maps.map_x.astype(np.float64), maps.map_y.astype(np.float64),
-                                               rays, self.config.depth_edge_rel)
+            depth, valid = sampler(range_mm * 1e-3, source_valid, self.config.depth_edge_rel)
             valid &= in_lens
             yield Frame(
                 name=f"{index:07d}", image=remap_image(fisheye, maps), image_format="jpg",
