@@ -44,7 +44,9 @@ from .base import ConversionError, Converter, ConverterConfig
 
 SPLITS = ("train", "val", "test")
 CONDITION_TERMS = ("Autumn", "Spring", "SummerNight", "Winter", "WinterNight", "Day", "Night", "Fall", "Summer")
-_CONDITIONS = re.compile("|".join(CONDITION_TERMS))
+# Conditions are suffixes ("OldTownWinter", "SeasonalForestWinterNight"); only a trailing run of
+# them is removed, so an environment name containing such a word elsewhere stays whole.
+_CONDITIONS = re.compile("(?:" + "|".join(sorted(CONDITION_TERMS, key=len, reverse=True)) + ")+$")
 SKY_CUTOFF_M = {"OldBrickHouse": 35.0, "Prison": 80.0, "OldTown": 80.0, "ShoreCaves": 120.0}
 DEFAULT_SKY_CUTOFF_M = 200.0
 # MapAnything's environment-level split (TartanAirV2Splits); every other environment is train.

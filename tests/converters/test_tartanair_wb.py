@@ -91,3 +91,10 @@ def test_split_without_camera_data_is_an_error(tmp_path):
     shutil.rmtree(os.path.join(raw, "val_camera_data"))
     with pytest.raises(Exception, match="val_camera_data"):
         TartanAirWBConverter(TartanAirWBConverter.config_class(root=raw)).list_scenes()
+
+
+def test_only_trailing_condition_words_are_removed():
+    from converters.tartanair_wb import geometric_env
+    assert geometric_env("SeasonalForestWinterNight") == "SeasonalForest"
+    assert geometric_env("OldTownSummer") == "OldTown"
+    assert geometric_env("DaylightFallsDay") == "DaylightFalls"  # words inside a name stay
