@@ -21,6 +21,7 @@ CPU figure is the per-worker cost even on a machine shared with other jobs).
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 import os
 import platform
 import sys
@@ -102,12 +103,20 @@ def main(argv=None) -> None:
             for i in range(args.items):
                 ds[i]
 
+        plain = MultiViewDataset([(folder, args.items)], replace(cfg, augment=None))
+        plain[0]
+
+        def random_access_no_augment():  # evaluation-style items: the same crops, no photometric work
+            for i in range(args.items):
+                plain[i]
+
         def streaming():
             for _ in stream:
                 pass
 
         modes = (("decode", decode_only, len(picked)), ("raw", decode_raw, len(picked)),
                  ("random", random_access, len(picked)),
+                 ("plain", random_access_no_augment, len(picked)),
                  ("stream", streaming, stream_views))
         best = {name: (0.0, 0.0) for name, _, _ in modes}
         # Interleaved rounds, best of each: the machine is shared and the fastest run is the least
@@ -124,6 +133,7 @@ def main(argv=None) -> None:
     for name, label, unit in (("decode", "decode only: JPEG (RGB) + EXR", "frames"),
                               ("raw", "decode only: JPEG (BGR) + EXR", "frames"),
                               ("random", "random access loader", "views"),
+                              ("plain", "  the same, augmentation off", "views"),
                               ("stream", "streaming loader (local files)", "views")):
         w, c = best[name]
         print(f"  {label:36s} {w:7.1f} {unit:>6s} {c:7.1f} {unit:>6s} {c / dc:11.2f}x")
