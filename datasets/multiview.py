@@ -23,7 +23,7 @@ never duplicates.
 from __future__ import annotations
 
 import logging
-from collections import Counter
+from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
 
 import cv2
@@ -68,6 +68,8 @@ class LoaderConfig:
     split: str | None = "train"
     """Only scenes of this split (None: all)."""
     seed: int = 0
+    score_cache_scenes: int = 256
+    """Scenes whose overlap scores a worker keeps in memory (least recently used go): N x N each."""
 
 
 class SceneSource:
@@ -79,7 +81,7 @@ class SceneSource:
         self.scenes = [s for s in self.shards.scenes() if config.split is None or s.split == config.split]
         if not self.scenes:
             raise ValueError(f"{folder}: no scenes in split {config.split!r}")
-        self._scores: dict[str, tuple[list[str], np.ndarray] | None] = {}
+        self._scores: OrderedDict[str, tuple[list[str], np.ndarray] | None] = OrderedDict()
         self.fallback_scenes: set[str] = set()
 
     @property
@@ -88,9 +90,13 @@ class SceneSource:
 
     def scores(self, scene: str) -> tuple[list[str], np.ndarray] | None:
         """(frame names, normalised overlap) of a scene, or None where it has no covisibility."""
-        if scene not in self._scores:
-            self._scores[scene] = self._load_scores(scene)
-        return self._scores[scene]
+        if scene in self._scores:
+            self._scores.move_to_end(scene)
+            return self._scores[scene]
+        scored = self._scores[scene] = self._load_scores(scene)
+        while len(self._scores) > max(1, self.config.score_cache_scenes):
+            self._scores.popitem(last=False)  # bounded memory on datasets with 100k scenes
+        return scored
 
     def _load_scores(self, scene: str):
         try:
@@ -187,6 +193,7 @@ class MultiViewDataset(torch.utils.data.Dataset):
         self.offsets = np.cumsum([0] + self.counts)
         self.epoch = 0
         self.stats: Counter = Counter()
+        self._orders: dict[tuple[int, int], np.ndarray] = {}
 
     def __len__(self) -> int:
         return int(self.offsets[-1])
@@ -199,8 +206,13 @@ class MultiViewDataset(torch.utils.data.Dataset):
         if not 0 <= index < len(self):
             raise IndexError(index)
         d = int(np.searchsorted(self.offsets, index, side="right") - 1)
-        src = self.sources[d]
-        order = np.random.default_rng([self.config.seed, epoch, d, 777]).permutation(len(src.scenes))
+        key = (epoch, d)
+        order = self._orders.get(key)
+        if order is None:  # one permutation per (epoch, dataset), not per item: 100k-scene datasets
+            if len(self._orders) > 4 * len(self.sources):
+                self._orders.clear()
+            n = len(self.sources[d].scenes)
+            order = self._orders[key] = np.random.default_rng([self.config.seed, epoch, d, 777]).permutation(n)
         return d, int(order[(index - self.offsets[d]) % len(order)])
 
     def __getitem__(self, index) -> list[dict]:

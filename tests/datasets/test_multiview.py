@@ -210,3 +210,15 @@ def test_augmentation_never_touches_geometry(data):
                 assert torch.equal(a[key], b[key]), key
             assert a["frame"] == b["frame"]
         assert any(not torch.equal(a["img"], b["img"]) for a, b in zip(with_aug[i], without[i]))
+
+
+def test_score_cache_is_bounded_and_does_not_change_samples(tmp_path):
+    folder, _ = make_dataset(str(tmp_path), n_scenes=4, n_frames=6)
+    cfg = dict(split=None, resolutions=[(56, 42)], num_views=(2, 3), augment=None)
+    small = MultiViewDataset([(folder, 12)], LoaderConfig(score_cache_scenes=1, **cfg))
+    big = MultiViewDataset([(folder, 12)], LoaderConfig(**cfg))
+    for i in range(12):
+        a, b = small[i], big[i]
+        assert [v["frame"] for v in a] == [v["frame"] for v in b]
+        assert len(small.sources[0]._scores) <= 1
+    assert len(big.sources[0]._scores) == 4
