@@ -282,8 +282,8 @@ def kept_shard_prefix(old_shards: list[dict], order: list[str], committed: dict[
                       will_appear: set[str]) -> list[dict]:
     """The longest prefix of a part's closed shards that a fresh run would write byte for byte.
 
-    ``order`` is the part's scene order; ``committed`` the scenes in the old shards (with their
-    frame rows); ``will_appear`` the scenes that may be packed in this run (staged or to convert).
+    ``order`` is the part's scene order; ``committed`` the scenes in the old shards;
+    ``will_appear`` the scenes that may be packed in this run (staged or to convert).
     A scene that will not be in the output whatever happens may be skipped over; any other scene
     out of order ends the prefix, which must also end at a scene boundary.
     """
@@ -303,7 +303,8 @@ def kept_shard_prefix(old_shards: list[dict], order: list[str], committed: dict[
         if not all(sc in matched for sc in shard["scenes"]):
             break
         kept.append(shard)
-    while kept and any(r[2] not in {k["name"] for k in kept} for r in committed[kept[-1]["scenes"][-1]]["frames"]):
+    # A scene's frames are contiguous: it continues past the prefix iff the next shard starts with it.
+    while kept and len(kept) < len(old_shards) and old_shards[len(kept)]["scenes"][:1] == kept[-1]["scenes"][-1:]:
         kept.pop()
     return kept
 
@@ -382,7 +383,8 @@ def _run(converter: Converter, opts: RunOptions) -> Summary:
             os.remove(index_path)  # stale until this part is done; readers fall back to the parts
         for sc in sorted({sc for s in dissolved for sc in s["scenes"]}):
             if sc in committed and sc not in kept_scenes and sc in by_name:
-                _salvage(out_dir, staging_dir, by_name[sc], committed[sc], fingerprint)
+                rows = mf.read_frame_rows(out_dir, committed[sc])
+                _salvage(out_dir, staging_dir, by_name[sc], dict(committed[sc], frames=rows), fingerprint)
                 staged.add(sc)
     committed = {k: v for k, v in committed.items() if k in kept_scenes}
 
@@ -406,7 +408,10 @@ def _run(converter: Converter, opts: RunOptions) -> Summary:
         still = []
         for sc, entry in pending_commit:
             if all(r[2] in closed for r in entry["frames"]):
-                state["scenes"][sc] = entry
+                # Rows go to the scene's own file, written once; the manifest keeps the summary.
+                rows_file = mf.write_frame_rows(out_dir, entry["key"], entry["frames"])
+                summary_entry = {k: v for k, v in entry.items() if k not in ("frames", "frame_columns")}
+                state["scenes"][sc] = dict(summary_entry, frames_file=rows_file)
                 for p in _staging_paths(staging_dir, by_name[sc]):
                     if os.path.exists(p):
                         os.remove(p)
@@ -464,6 +469,11 @@ def _run(converter: Converter, opts: RunOptions) -> Summary:
     assert not pending_commit, "every packed scene is committed once the last shard closes"
     write_part(complete=True)
     shutil.rmtree(staging_dir, ignore_errors=True)
+    for s in part_scenes:  # frame-rows files of this part's scenes that are no longer in the output
+        if s.name not in state["scenes"]:
+            stale = os.path.join(out_dir, mf.frames_file(s.key))
+            if os.path.exists(stale):
+                os.remove(stale)
     mf.write_json_atomic(os.path.join(out_dir, f"failures-part-{opts.part:03d}-of-{opts.of:03d}.json"),
                          sorted(failures.values(), key=lambda f: f["scene"]), indent=1)
     if len(mf.part_files(out_dir)) == opts.of:

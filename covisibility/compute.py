@@ -56,8 +56,8 @@ class Params:
 def scene_params(params: Params, ds: ShardDataset, scene: str) -> dict:
     """What a stored result must match to be reused: parameters, algorithm and the scene's frames."""
     entry = ds.manifest["scenes"][scene]
-    frames = json.dumps([entry["frames"], ds.manifest["converter_version"], ds.manifest["options"]],
-                        sort_keys=True)
+    rows = list(ds.frame_rows(scene).values())
+    frames = json.dumps([rows, ds.manifest["converter_version"], ds.manifest["options"]], sort_keys=True)
     return {"algorithm_version": ALGORITHM_VERSION, **dataclasses.asdict(params),
             "is_metric": bool(entry["is_metric"]), "input_sha1": hashlib.sha1(frames.encode()).hexdigest()}
 

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: frame rows moved from the manifest to frames/<scene_key>.json
 
 MANIFEST_NAME = "index.json"
 FAILURES_NAME = "failures.json"

@@ -1,19 +1,25 @@
-"""The dataset manifest (``index.json``) and its per-part pieces.
+"""The dataset manifest (``index.json``), its per-part pieces, and the per-scene frame rows.
 
 A conversion run for part I of N writes ``index-part-III-of-NNN.json`` beside its shards after
 every closed shard; ``merge`` combines all N parts into ``index.json``. Readers use ``index.json``
 when it exists and otherwise combine whatever part files they find (``load``), so a dataset is
-readable while a job array is still running. Layout of both (schema_version 1):
+readable while a job array is still running. Layout of both (schema_version 2):
 
-    {"schema_version": 1, "dataset": str, "license": str, "is_metric": bool,
+    {"schema_version": 2, "dataset": str, "license": str, "is_metric": bool,
      "is_synthetic": bool, "converter_version": str, "options": {...},
      "covisibility": {"dir": "covisibility"},
      "parts": {"of": N, "done": [I, ...]},
-     "shards": [{"name", "bytes", "sha256", "samples", "part"}],
-     "scenes": {name: {"key", "split", "is_metric", "has_depth", "frame_count",
-                       "frame_columns": ["name", "key", "shard", "offset", "length"],
-                       "frames": [[name, key, shard_name, offset, length], ...]}},
+     "shards": [{"name", "bytes", "sha256", "samples", "scenes"}],
+     "scenes": {name: {"key", "split", "is_metric", "has_depth", "frames_with_depth",
+                       "frame_count", "frames_file": "frames/<scene_key>.json"}},
      "failures": [{"scene", "file", "error"}]}
+
+Where each frame lives is kept out of the manifest, one small file per scene, written once when the
+scene is complete, so the manifest stays small (a 30M-frame dataset would otherwise need a
+multi-GB ``index.json`` that every reader loads and every closed shard rewrites):
+
+    frames/<scene_key>.json: {"frame_columns": ["name", "key", "shard", "offset", "length"],
+                              "frames": [[name, frame_key, shard_name, offset, length], ...]}
 """
 
 from __future__ import annotations
@@ -34,6 +40,30 @@ def part_file_name(part: int, of: int) -> str:
 
 def shard_prefix(dataset: str, part: int, of: int) -> str:
     return f"{dataset}-p{part:03d}of{of:03d}"
+
+
+FRAMES_DIR = "frames"
+
+
+def frames_file(scene_key: str) -> str:
+    """The frame-rows file of a scene, relative to the dataset folder."""
+    return f"{FRAMES_DIR}/{scene_key}.json"
+
+
+def write_frame_rows(folder: str, scene_key: str, rows: list[list]) -> str:
+    """Write a scene's frame rows atomically; returns the file's path relative to ``folder``."""
+    rel = frames_file(scene_key)
+    os.makedirs(os.path.join(folder, FRAMES_DIR), exist_ok=True)
+    write_json_atomic(os.path.join(folder, rel), {"frame_columns": list(fmt.FRAME_COLUMNS), "frames": rows})
+    return rel
+
+
+def read_frame_rows(folder: str, entry: dict) -> list[list]:
+    """A scene's frame rows ``[name, frame_key, shard, offset, length]`` from its manifest entry."""
+    doc = read_json(os.path.join(folder, entry["frames_file"]))
+    if doc.get("frame_columns") != list(fmt.FRAME_COLUMNS):
+        raise ValueError(f"{entry['frames_file']}: frame_columns {doc.get('frame_columns')} != {list(fmt.FRAME_COLUMNS)}")
+    return doc["frames"]
 
 
 def write_json_atomic(path: str, obj, indent: int | None = None) -> None:

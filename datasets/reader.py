@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,7 +30,12 @@ class SceneInfo:
     is_metric: bool
     has_depth: bool
     frame_count: int
-    frame_names: list[str]
+    _dataset: "ShardDataset" = field(repr=False, compare=False, default=None)
+
+    @property
+    def frame_names(self) -> list[str]:
+        """The scene's frames in stored order (read from its frame-rows file on first use)."""
+        return list(self._dataset.frame_rows(self.name))
 
 
 @dataclass
@@ -116,13 +122,16 @@ def decode_fields(fields: dict[str, bytes], *, decode_image: bool = True, decode
     return FrameData(meta=meta, image=image, depth=depth, valid=valid, masks=masks)
 
 
+ROW_CACHE_SCENES = 1024
+
+
 class ShardDataset:
     """Random access to one converted dataset folder (``shards/<dataset>``) through its manifest."""
 
     def __init__(self, folder: str):
         self.folder = folder
         self.manifest = manifest.load(folder)
-        self._frames: dict[str, dict[str, list]] = {}
+        self._frames: OrderedDict[str, dict[str, list]] = OrderedDict()
 
     @property
     def dataset(self) -> str:
@@ -144,21 +153,30 @@ class ShardDataset:
         except KeyError:
             raise KeyError(f"{self.folder}: no scene {name!r}") from None
         return SceneInfo(name=name, key=e["key"], split=e["split"], is_metric=e["is_metric"],
-                         has_depth=e["has_depth"], frame_count=e["frame_count"],
-                         frame_names=[row[0] for row in e["frames"]])
+                         has_depth=e["has_depth"], frame_count=e["frame_count"], _dataset=self)
 
     def scenes(self) -> list[SceneInfo]:
         return [self.scene(n) for n in self.scene_names()]
 
-    def _frame_rows(self, scene: str) -> dict[str, list]:
-        if scene not in self._frames:
-            self.scene(scene)  # raises a clear KeyError
-            self._frames[scene] = {row[0]: row for row in self.manifest["scenes"][scene]["frames"]}
+    def frame_rows(self, scene: str) -> dict[str, list]:
+        """{frame name: [name, frame_key, shard, offset, length]} of a scene, in stored order.
+
+        Read from the scene's frame-rows file; the most recent ``ROW_CACHE_SCENES`` scenes stay in
+        memory, so a worker touching every scene of a huge dataset stays bounded.
+        """
+        if scene in self._frames:
+            self._frames.move_to_end(scene)
+            return self._frames[scene]
+        self.scene(scene)  # raises a clear KeyError
+        rows = manifest.read_frame_rows(self.folder, self.manifest["scenes"][scene])
+        self._frames[scene] = {row[0]: row for row in rows}
+        while len(self._frames) > ROW_CACHE_SCENES:
+            self._frames.popitem(last=False)
         return self._frames[scene]
 
     def read_fields(self, scene: str, frame: str) -> dict[str, bytes]:
-        """The raw {field: bytes} of one frame, read with one seek through the manifest offsets."""
-        rows = self._frame_rows(scene)
+        """The raw {field: bytes} of one frame, read with one seek through its byte span."""
+        rows = self.frame_rows(scene)
         if frame not in rows:
             raise KeyError(f"{self.folder}: scene {scene!r} has no frame {frame!r}")
         _, frame_key, shard, offset, length = rows[frame]
@@ -171,5 +189,5 @@ class ShardDataset:
 
     def iter_scene(self, scene: str, *, decode_image: bool = True):
         """Frames of a scene in stored order."""
-        for name in self._frame_rows(scene):
+        for name in list(self.frame_rows(scene)):
             yield self.read_frame(scene, name, decode_image=decode_image)

@@ -125,10 +125,15 @@ def validate(folder: str, progress: bool = True) -> list[str]:
     dataset = manifest["dataset"]
     by_key: dict[tuple[str, str], tuple[str, int, int, str]] = {}
     for scene, entry in manifest["scenes"].items():
-        if entry["frame_count"] != len(entry["frames"]):
-            problems.append(f"{fmt.MANIFEST_NAME}: scene {scene!r} frame_count {entry['frame_count']} "
-                            f"!= {len(entry['frames'])} rows")
-        for name, key, shard, offset, length in entry["frames"]:
+        try:
+            rows = mf.read_frame_rows(folder, entry)
+        except (OSError, ValueError, KeyError) as exc:
+            problems.append(f"{entry.get('frames_file', fmt.MANIFEST_NAME)}: scene {scene!r}: unreadable frame rows ({exc})")
+            continue
+        if entry["frame_count"] != len(rows):
+            problems.append(f"{entry['frames_file']}: scene {scene!r} frame_count {entry['frame_count']} "
+                            f"!= {len(rows)} rows")
+        for name, key, shard, offset, length in rows:
             by_key[(shard, fmt.sample_key(entry["key"], key))] = (scene, name, offset, length)
     seen = set()
     total = sum(s["samples"] for s in manifest["shards"])

@@ -68,7 +68,7 @@ def test_shards_roll_at_target_size_and_scenes_stay_contiguous(raw, tmp_path):
     assert len(ds.manifest["shards"]) > 2
     order = [s["name"] for s in ds.manifest["shards"]]
     for scene in ds.scene_names():
-        rows = ds.manifest["scenes"][scene]["frames"]
+        rows = list(ds.frame_rows(scene).values())
         idx = [order.index(r[2]) for r in rows]
         assert idx == sorted(idx) and idx[-1] - idx[0] <= len(rows)  # one contiguous run of shards
         offs = [(order.index(r[2]), r[3]) for r in rows]
@@ -217,12 +217,8 @@ def _shard(name, scenes):
     return {"name": name, "scenes": scenes}
 
 
-def _entry(*shards):
-    return {"frames": [["f", "f", s, 0, 1] for s in shards]}
-
-
 def test_kept_prefix_rules():
-    committed = {"a": _entry("s0"), "b": _entry("s0", "s1"), "d": _entry("s2")}
+    committed = {"a": {}, "b": {}, "d": {}}
     shards = [_shard("s0", ["a", "b"]), _shard("s1", ["b"]), _shard("s2", ["d"])]
     order = ["a", "b", "c", "d"]
     # c is neither done nor attempted now: it cannot appear, so everything stays.
@@ -230,7 +226,20 @@ def test_kept_prefix_rules():
     # c will be converted now: it goes between b and d, so s2 must be rewritten.
     assert driver.kept_shard_prefix(shards, order, committed, {"c"}) == shards[:2]
     # A scene spanning s0 and s1 cannot be cut: when s1 must go (c now comes before d), s0 goes too.
-    spanning = {"a": _entry("s0"), "b": _entry("s0", "s1"), "d": _entry("s1")}
     two = [_shard("s0", ["a", "b"]), _shard("s1", ["b", "d"])]
-    assert driver.kept_shard_prefix(two, order, spanning, set()) == two
-    assert driver.kept_shard_prefix(two, order, spanning, {"c"}) == []
+    assert driver.kept_shard_prefix(two, order, committed, set()) == two
+    assert driver.kept_shard_prefix(two, order, committed, {"c"}) == []
+
+
+def test_frame_rows_live_beside_the_manifest(raw, tmp_path):
+    root, truth = raw
+    out = str(tmp_path / "rows")
+    convert(BlendedMVSConverter, root, out)
+    f = folder(out)
+    m = mf.read_json(os.path.join(f, "index.json"))
+    assert all("frames" not in e and e["frames_file"] == f"frames/{e['key']}.json" for e in m["scenes"].values())
+    scene = sorted(truth.scenes)[0]
+    rows = mf.read_frame_rows(f, m["scenes"][scene])
+    assert [r[0] for r in rows] == [fr.name for fr in truth.scenes[scene].frames]
+    os.remove(os.path.join(f, m["scenes"][scene]["frames_file"]))
+    assert any("unreadable frame rows" in p and scene in p for p in validate(f, progress=False))

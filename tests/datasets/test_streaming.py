@@ -54,7 +54,8 @@ def test_ranks_and_workers_read_disjoint_shards_over_http(served):
     manifest = ShardDataset(folder).manifest
     shards = manifest["shards"]
     assert len(shards) >= 8
-    frame_shard = {(scene, row[0]): row[2] for scene, e in manifest["scenes"].items() for row in e["frames"]}
+    rows = ShardDataset(folder).frame_rows
+    frame_shard = {(scene, row[0]): row[2] for scene in manifest["scenes"] for row in rows(scene).values()}
     src = StreamSource.from_folder(folder, base_url=url)
     assert all(u.startswith("http://127.0.0.1") for u in src.urls)
     seen = {}
@@ -182,7 +183,8 @@ def test_pipe_urls_and_unknown_members_never_unpickled(served, tmp_path):
     manifest = ShardDataset(local).manifest
     first = manifest["shards"][0]["name"]
     scene = manifest["shards"][0]["scenes"][0]
-    key = f"{manifest['scenes'][scene]['key']}__{manifest['scenes'][scene]['frames'][0][1]}"
+    first_row = next(iter(ShardDataset(local).frame_rows(scene).values()))
+    key = f"{manifest['scenes'][scene]['key']}__{first_row[1]}"
     _add_members(os.path.join(local, first), key, {"evil.pickle": payload, "extra.pyd": payload, "x.pth": payload})
     src = StreamSource(urls=[f"pipe:cat {os.path.join(local, s['name'])}" for s in manifest["shards"]], folder=local)
     ds = StreamingMultiView([src], _config(), images_per_batch=4, rank=0, world_size=1)
