@@ -72,21 +72,46 @@ def plan_crop(src: tuple[int, int], target: tuple[int, int], rng: np.random.Gene
     return CropPlan(src=(w, h), resized=(rw, rh), offset=(left, top), target=(tw, th))
 
 
-def apply_image(rgb: np.ndarray, plan: CropPlan) -> np.ndarray:
-    """(H, W, 3) uint8 -> (H_t, W_t, 3) uint8 (a view into the resized image).
+def jpeg_reduction(src: tuple[int, int], target: tuple[int, int], max_zoom: float = 0.0) -> int:
+    """The largest JPEG decode reduction (1, 2, 4 or 8) that still covers ``target`` at any zoom.
 
-    OpenCV's bilinear resize maps output pixel x to source ``(x + 0.5) * W / W' - 0.5``: the
-    pixel-edge-aligned mapping the intrinsics follow. A shrink by 2x or more first area-averages by
-    the integer factor (against aliasing); the composition of two edge-aligned resizes is edge-aligned.
+    libjpeg decodes at 1/2, 1/4 or 1/8 scale by truncating the DCT: output pixel i averages source
+    pixels [r i, r (i + 1)), the same edge-aligned mapping as an area downscale, for a fraction of the
+    decoding cost. The reduced image must stay at least as large as the resized one, so the
+    bilinear step after it never enlarges.
     """
-    src = rgb
-    n = int(1 / max(plan.resized[0] / plan.src[0], plan.resized[1] / plan.src[1]))
+    (w, h), (tw, th) = src, target
+    s = max(tw / w, th / h) * (1 + max_zoom)
+    for r in (8, 4, 2):
+        if r * s <= 1:
+            return r
+    return 1
+
+
+def apply_image(image: np.ndarray, plan: CropPlan, reduction: int = 1) -> np.ndarray:
+    """(H, W, 3) uint8 -> (H_t, W_t, 3) uint8, the cover-resize then crop of ``plan``, bilinear.
+
+    ``image`` is the source of ``plan.src`` decoded at ``1 / reduction`` scale (``jpeg_reduction``).
+    Output pixel x samples the full-size source at ``(x + left + 0.5) * W / W' - 0.5`` (the
+    pixel-edge-aligned mapping the intrinsics follow); only the kept pixels are computed, in one
+    ``warpAffine``. A remaining shrink by 2x or more is first area-averaged by the integer factor
+    (against aliasing); every step is edge-aligned, so the composition is.
+    """
+    (w, h), (rw, rh) = plan.src, plan.resized
+    src = image
+    # Full-size source -> this image: x_img + 0.5 = (x + 0.5) * ix, with ix = W_img / (W / reduction)
+    # for a whole-block width (libjpeg rounds partial blocks up; the exact factor is 1 / reduction).
+    ix = iy = 1.0 / reduction
+    n = int(1 / max(rw / (w * ix), rh / (h * iy)))
     if n >= 2:
-        src = cv2.resize(rgb, (max(1, round(plan.src[0] / n)), max(1, round(plan.src[1] / n))),
-                         interpolation=cv2.INTER_AREA)
-    resized = cv2.resize(src, plan.resized, interpolation=cv2.INTER_LINEAR)
+        small = (max(1, round(src.shape[1] / n)), max(1, round(src.shape[0] / n)))
+        ix, iy = ix * small[0] / src.shape[1], iy * small[1] / src.shape[0]
+        src = cv2.resize(src, small, interpolation=cv2.INTER_AREA)
+    kx, ky = rw / (w * ix), rh / (h * iy)
     (left, top), (tw, th) = plan.offset, plan.target
-    return resized[top:top + th, left:left + tw]
+    # Forward map image -> output: x' = k (x + 0.5) - 0.5 - left (warpAffine inverts it).
+    M = np.array([[kx, 0.0, 0.5 * kx - 0.5 - left], [0.0, ky, 0.5 * ky - 0.5 - top]])
+    return cv2.warpAffine(src, M, (tw, th), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
 def apply_nearest(array: np.ndarray, plan: CropPlan) -> np.ndarray:

@@ -32,7 +32,7 @@ import torch
 
 from . import covis, walk
 from .augment import Photometric
-from .crops import aspect_resolutions, apply_image, apply_nearest, plan_crop
+from .crops import apply_image, apply_nearest, aspect_resolutions, jpeg_reduction, plan_crop
 from .reader import FrameData, ShardDataset, decode_fields
 from .views import make_view
 
@@ -132,34 +132,44 @@ class SceneSource:
         return None if idx is None else [names[i] for i in idx]
 
 
-def decode_frame(fields: dict[str, bytes]) -> tuple[FrameData, np.ndarray]:
-    """Decode one sample for the loader: (FrameData without its image, (H, W, 3) uint8 **BGR** image).
+def decode_frame(fields: dict[str, bytes], target: tuple[int, int] | None = None, max_zoom: float = 0.0
+                 ) -> tuple[FrameData, np.ndarray, int]:
+    """Decode one sample for the loader: (FrameData without its image, (H, W, 3) uint8 **BGR** image,
+    the image's decode reduction).
 
     Everything but the image goes through ``decode_fields``. The image is decoded straight to
     OpenCV's BGR order: resizing does not care about channel order, and ``normalise_image`` reads
-    the planes in RGB order for free, which saves the RGB copy of a full-size frame.
+    the planes in RGB order for free, which saves the RGB copy of a full-size frame. Given the output
+    ``target`` (W, H), a JPEG much larger than it is decoded at 1/2, 1/4 or 1/8 scale
+    (``crops.jpeg_reduction``): a 24-megapixel photo for a 518 px view costs a fraction of a full decode.
     """
     # valid.png is skipped: the format guarantees valid == (depth > 0) (the validator checks it).
     frame = decode_fields(fields, decode_image=False, decode_valid=False)
-    name = f"image.{frame.meta.get('image_format', 'jpg')}"
+    fmt_ = frame.meta.get("image_format", "jpg")
+    name = f"image.{fmt_}"
     if name not in fields:
         raise ValueError(f"sample has no {name}")
-    bgr = cv2.imdecode(np.frombuffer(fields[name], np.uint8), cv2.IMREAD_COLOR)
+    reduction = 1
+    if target is not None and fmt_ == "jpg":
+        reduction = jpeg_reduction((frame.meta["width"], frame.meta["height"]), target, max_zoom)
+    flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+            8: cv2.IMREAD_REDUCED_COLOR_8}[reduction]
+    bgr = cv2.imdecode(np.frombuffer(fields[name], np.uint8), flag)
     if bgr is None:
         raise ValueError(f"{name}: unreadable image")
-    return frame, bgr
+    return frame, bgr, reduction
 
 
-def build_views(frames: list[tuple[FrameData, np.ndarray]], target: tuple[int, int], rng: np.random.Generator,
+def build_views(frames: list[tuple[FrameData, np.ndarray, int]], target: tuple[int, int], rng: np.random.Generator,
                 config: LoaderConfig) -> list[dict]:
     """Crop, resize and augment ``decode_frame`` results into view dicts (``datasets.views``) of size ``target`` (W, H)."""
     # Photometric draws come from their own stream, so switching augmentation off keeps the same crops.
     photo_rng = np.random.default_rng(rng.integers(2**63))
     out = []
-    for fr, bgr in frames:
-        h, w = bgr.shape[:2]
+    for fr, bgr, reduction in frames:
+        w, h = fr.meta["width"], fr.meta["height"]  # the plan is in full-size pixels, like K and depth
         plan = plan_crop((w, h), target, rng, max_zoom=config.max_zoom, jitter=config.jitter_crop)
-        image = apply_image(bgr, plan)
+        image = apply_image(bgr, plan, reduction)
         if config.augment is not None:
             image = config.augment(image, photo_rng, bgr=True)
         depth = valid = None
@@ -231,8 +241,9 @@ class MultiViewDataset(torch.utils.data.Dataset):
             scene = src.scenes[scene_index].name
             names = src.choose_frames(scene, k, rng)
             if names is not None:
-                frames = [decode_frame(src.shards.read_fields(scene, n)) for n in names]
-                return build_views(frames, cfg.resolutions[res_index], rng, cfg)
+                target = cfg.resolutions[res_index]
+                frames = [decode_frame(src.shards.read_fields(scene, n), target, cfg.max_zoom) for n in names]
+                return build_views(frames, target, rng, cfg)
             self.stats["scene_retries"] += 1
             log.debug("%s: scene %s cannot give %d distinct connected views; drawing another scene "
                       "(%d retries so far)", src.name, scene, k, self.stats["scene_retries"])

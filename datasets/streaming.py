@@ -254,7 +254,7 @@ class StreamingMultiView(torch.utils.data.IterableDataset):
                     continue
                 _, chunk, idx = picked
                 try:
-                    frames = [decode_frame(chunk.frames[i][1]) for i in idx]
+                    frames = [decode_frame(chunk.frames[i][1], res, cfg.max_zoom) for i in idx]
                 except ValueError as exc:
                     self._skip(ValueError(f"{chunk.scene}: {exc}"))
                     continue
