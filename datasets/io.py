@@ -98,7 +98,7 @@ def decode_exr(src, channel: str | None = None) -> np.ndarray:
                 channel = next(iter(chans))
             if channel not in chans:
                 raise ValueError(f"EXR has no channel {channel!r} (has {sorted(chans)})")
-            return np.array(chans[channel].pixels, dtype=np.float32)
+            return np.asarray(chans[channel].pixels, dtype=np.float32)  # already a fresh array: no copy
     except ValueError:
         raise
     except Exception as exc:  # OpenEXR raises RuntimeError/OSError on corrupt data

@@ -36,8 +36,8 @@ import torch
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 # (x / 255 - mean) / std as one multiply-add per channel.
-_SCALE = torch.tensor([1 / (255 * s) for s in IMAGENET_STD]).view(3, 1, 1)
-_OFFSET = torch.tensor([-m / s for m, s in zip(IMAGENET_MEAN, IMAGENET_STD)]).view(3, 1, 1)
+_SCALE_NP = np.array([1 / (255 * s) for s in IMAGENET_STD], np.float32)
+_OFFSET_NP = np.array([-m / s for m, s in zip(IMAGENET_MEAN, IMAGENET_STD)], np.float32)
 
 TENSOR_KEYS = ("img", "depth_z", "valid_mask", "non_ambiguous_mask", "K", "world_from_cam", "true_shape")
 FLAG_KEYS = ("is_metric", "is_synthetic", "has_depth")
@@ -50,8 +50,13 @@ def normalise_image(image: np.ndarray, *, bgr: bool = False) -> torch.Tensor:
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"image must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
     planes = cv2.split(image)  # the fast HWC -> CHW transpose
-    planes = torch.from_numpy(np.stack(planes[::-1] if bgr else planes)).float()
-    return planes.mul_(_SCALE).add_(_OFFSET)
+    if bgr:
+        planes = planes[::-1]
+    out = np.empty((3,) + image.shape[:2], np.float32)
+    for c, plane in enumerate(planes):  # uint8 -> scaled float32 in one pass per contiguous plane
+        np.multiply(plane, _SCALE_NP[c], out=out[c], casting="unsafe")
+        out[c] += _OFFSET_NP[c]
+    return torch.from_numpy(out)
 
 
 def denormalise_image(img: torch.Tensor) -> np.ndarray:
