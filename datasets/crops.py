@@ -124,4 +124,4 @@ def apply_nearest(array: np.ndarray, plan: CropPlan) -> np.ndarray:
     (left, top), (tw, th) = plan.offset, plan.target
     rows = np.minimum(((np.arange(top, top + th) + 0.5) * h / rh).astype(np.int64), h - 1)
     cols = np.minimum(((np.arange(left, left + tw) + 0.5) * w / rw).astype(np.int64), w - 1)
-    return array.take(rows, axis=0).take(cols, axis=1)
+    return array[rows].take(cols, axis=1)
