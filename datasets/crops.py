@@ -114,14 +114,24 @@ def apply_image(image: np.ndarray, plan: CropPlan, reduction: int = 1) -> np.nda
     return cv2.warpAffine(src, M, (tw, th), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
+def nearest_indices(plan: CropPlan) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols): the source row of each output row and the source column of each output column.
+
+    Output pixel (i, j) takes source pixel (rows[i], cols[j]): the one under its centre,
+    ``floor((i + top + 0.5) * H / H')``. Both are non-decreasing int64 arrays.
+    """
+    (w, h), (rw, rh) = plan.src, plan.resized
+    (left, top), (tw, th) = plan.offset, plan.target
+    rows = np.minimum(((np.arange(top, top + th) + 0.5) * h / rh).astype(np.int64), h - 1)
+    cols = np.minimum(((np.arange(left, left + tw) + 0.5) * w / rw).astype(np.int64), w - 1)
+    return rows, cols
+
+
 def apply_nearest(array: np.ndarray, plan: CropPlan) -> np.ndarray:
     """(H, W) depth or mask -> (H_t, W_t), nearest neighbour: no value is ever interpolated.
 
     Equal to ``datasets.resize.nearest_resize`` to ``resized`` followed by the crop (each output
     pixel takes the source pixel under its centre), computed for the kept pixels only.
     """
-    (w, h), (rw, rh) = plan.src, plan.resized
-    (left, top), (tw, th) = plan.offset, plan.target
-    rows = np.minimum(((np.arange(top, top + th) + 0.5) * h / rh).astype(np.int64), h - 1)
-    cols = np.minimum(((np.arange(left, left + tw) + 0.5) * w / rw).astype(np.int64), w - 1)
+    rows, cols = nearest_indices(plan)
     return array[rows].take(cols, axis=1)

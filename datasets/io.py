@@ -109,6 +109,49 @@ def decode_exr_depth(src) -> np.ndarray:
     return decode_exr(src, EXR_DEPTH_CHANNEL)
 
 
+# OpenEXR's scanline API (``InputFile.channel(name, type, first, last)``) decodes only the chunks
+# holding the asked rows (16 rows per ZIP chunk); the newer ``File`` API always decodes every row.
+# The scanline API is marked deprecated upstream, so without it we decode all rows and slice.
+_LEGACY_EXR = hasattr(OpenEXR, "InputFile")
+if _LEGACY_EXR:
+    import Imath
+    _FLOAT = Imath.PixelType(Imath.PixelType.FLOAT)
+
+
+def decode_exr_rows(src, channel: str, first: int, stop: int) -> np.ndarray:
+    """Rows ``[first, stop)`` of one EXR channel (bytes or path) as (stop - first, W) float32.
+
+    Row 0 is the top row of the data window. Only the compressed chunks overlapping the rows are
+    decoded, so a loader that keeps part of an image pays for that part. The result may be
+    read-only (it can wrap OpenEXR's buffer).
+    """
+    if not _LEGACY_EXR:
+        full = decode_exr(src, channel)
+        if not 0 <= first < stop <= full.shape[0]:
+            raise ValueError(f"rows [{first}, {stop}) outside the EXR's {full.shape[0]} rows")
+        return full[first:stop]
+    stream = io.BytesIO(_read(src)) if not isinstance(src, (str, os.PathLike)) else str(src)
+    try:
+        f = OpenEXR.InputFile(stream)
+        try:
+            window = f.header()["dataWindow"]
+            width, height = window.max.x - window.min.x + 1, window.max.y - window.min.y + 1
+            if not 0 <= first < stop <= height:
+                raise ValueError(f"rows [{first}, {stop}) outside the EXR's {height} rows")
+            if channel not in f.header()["channels"]:
+                raise ValueError(f"EXR has no channel {channel!r} (has {sorted(f.header()['channels'])})")
+            data = f.channel(channel, _FLOAT, window.min.y + first, window.min.y + stop - 1)
+        finally:
+            f.close()
+    except ValueError:
+        raise
+    except Exception as exc:  # OSError / TypeError on corrupt data
+        raise ValueError(f"unreadable EXR: {exc}") from exc
+    if len(data) != 4 * width * (stop - first):
+        raise ValueError(f"EXR gave {len(data)} bytes for {stop - first} rows of {width} float32")
+    return np.frombuffer(data, np.float32).reshape(stop - first, width)
+
+
 # ---------------------------------------------------------------- PNG / JPEG
 
 def encode_mask_png(mask: np.ndarray) -> bytes:

@@ -22,6 +22,7 @@ never duplicates.
 
 from __future__ import annotations
 
+import json
 import logging
 from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
@@ -32,9 +33,11 @@ import torch
 
 from . import covis, walk
 from .augment import Photometric
-from .crops import apply_image, apply_nearest, aspect_resolutions, jpeg_reduction, plan_crop
-from .reader import FrameData, ShardDataset, decode_fields
-from .views import make_view
+from . import format as fmt
+from . import io
+from .crops import apply_image, aspect_resolutions, jpeg_reduction, nearest_indices, plan_crop
+from .reader import ShardDataset
+from .views import CollatedViews, ViewBatch, make_view
 
 log = logging.getLogger(__name__)
 
@@ -132,57 +135,97 @@ class SceneSource:
         return None if idx is None else [names[i] for i in idx]
 
 
-def decode_frame(fields: dict[str, bytes], target: tuple[int, int] | None = None, max_zoom: float = 0.0
-                 ) -> tuple[FrameData, np.ndarray, int]:
-    """Decode one sample for the loader: (FrameData without its image, (H, W, 3) uint8 **BGR** image,
-    the image's decode reduction).
+def read_meta(fields: dict[str, bytes]) -> dict:
+    """The sample's ``meta.json``; raises ValueError naming what is wrong."""
+    if fmt.META_FIELD not in fields:
+        raise ValueError(f"sample has no {fmt.META_FIELD}")
+    try:
+        return json.loads(fields[fmt.META_FIELD])
+    except ValueError as exc:
+        raise ValueError(f"{fmt.META_FIELD}: invalid JSON ({exc})") from exc
 
-    Everything but the image goes through ``decode_fields``. The image is decoded straight to
-    OpenCV's BGR order: resizing does not care about channel order, and ``normalise_image`` reads
-    the planes in RGB order for free, which saves the RGB copy of a full-size frame. Given the output
-    ``target`` (W, H), a JPEG much larger than it is decoded at 1/2, 1/4 or 1/8 scale
-    (``crops.jpeg_reduction``): a 24-megapixel photo for a 518 px view costs a fraction of a full decode.
+
+def decode_bgr(fields: dict[str, bytes], meta: dict, target: tuple[int, int] | None = None,
+               max_zoom: float = 0.0) -> tuple[np.ndarray, int]:
+    """The sample's image as (H, W, 3) uint8 **BGR**, and its decode reduction (1, 2, 4 or 8).
+
+    Decoded straight to OpenCV's BGR order: resizing does not care about channel order, and
+    ``normalise_image`` reads the planes in RGB order for free, which saves the RGB copy of a
+    full-size frame. Given the output ``target`` (W, H), a JPEG much larger than it is decoded at
+    1/2, 1/4 or 1/8 scale (``crops.jpeg_reduction``): a 24-megapixel photo for a 518 px view costs
+    a fraction of a full decode.
     """
-    # valid.png is skipped: the format guarantees valid == (depth > 0) (the validator checks it).
-    frame = decode_fields(fields, decode_image=False, decode_valid=False)
-    fmt_ = frame.meta.get("image_format", "jpg")
+    fmt_ = meta.get("image_format", "jpg")
     name = f"image.{fmt_}"
     if name not in fields:
         raise ValueError(f"sample has no {name}")
     reduction = 1
     if target is not None and fmt_ == "jpg":
-        reduction = jpeg_reduction((frame.meta["width"], frame.meta["height"]), target, max_zoom)
+        reduction = jpeg_reduction((meta["width"], meta["height"]), target, max_zoom)
     flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
             8: cv2.IMREAD_REDUCED_COLOR_8}[reduction]
     bgr = cv2.imdecode(np.frombuffer(fields[name], np.uint8), flag)
     if bgr is None:
         raise ValueError(f"{name}: unreadable image")
-    return frame, bgr, reduction
+    return bgr, reduction
 
 
-def build_views(frames: list[tuple[FrameData, np.ndarray, int]], target: tuple[int, int], rng: np.random.Generator,
-                config: LoaderConfig) -> list[dict]:
-    """Crop, resize and augment ``decode_frame`` results into view dicts (``datasets.views``) of size ``target`` (W, H)."""
+def _field(fields: dict[str, bytes], meta: dict, name: str) -> bytes:
+    if name not in fields:
+        raise ValueError(f"{meta.get('scene')}/{meta.get('frame')}: meta lists {name} but the sample has none")
+    return fields[name]
+
+
+def build_views(samples: list[dict[str, bytes]], target: tuple[int, int], rng: np.random.Generator,
+                config: LoaderConfig, out: list[dict] | None = None) -> list[dict]:
+    """Decode, crop, resize and augment raw samples ({field: bytes}) into view dicts of size ``target`` (W, H).
+
+    Each frame's crop is planned before anything is decoded, so only what the view keeps is
+    decoded: the JPEG at the largest DCT reduction that still covers the view, and of the depth EXR
+    only the chunks holding the rows the nearest-neighbour crop samples. ``valid.png`` is never
+    read (the format guarantees valid == depth > 0; the validator checks it), nor any mask other
+    than ``nonambiguous``. ``out``: per-view tensor slots to write into (``ViewBatch.slots()``).
+    Raises ValueError naming the field when a sample cannot be decoded.
+    """
     # Photometric draws come from their own stream, so switching augmentation off keeps the same crops.
     photo_rng = np.random.default_rng(rng.integers(2**63))
-    out = []
-    for fr, bgr, reduction in frames:
-        w, h = fr.meta["width"], fr.meta["height"]  # the plan is in full-size pixels, like K and depth
+    views = []
+    for v, fields in enumerate(samples):
+        m = read_meta(fields)
+        try:
+            w, h = m["width"], m["height"]  # the plan is in full-size pixels, like K and depth
+            K, world_from_cam = np.asarray(m["K"], np.float64), m["world_from_cam"]
+        except KeyError as exc:
+            raise ValueError(f"{fmt.META_FIELD}: missing {exc}") from exc
         plan = plan_crop((w, h), target, rng, max_zoom=config.max_zoom, jitter=config.jitter_crop)
+        bgr, reduction = decode_bgr(fields, m, target, config.max_zoom)
         image = apply_image(bgr, plan, reduction)
         if config.augment is not None:
             image = config.augment(image, photo_rng, bgr=True)
-        depth = valid = None
-        if fr.depth is not None:
-            depth = apply_nearest(fr.depth, plan)  # valid = depth > 0, derived in make_view
-        nonamb = fr.masks.get(NONAMBIGUOUS_MASK)
-        m = fr.meta
-        out.append(make_view(image=image, bgr=True, depth_z=depth, valid=valid,
-                             non_ambiguous=None if nonamb is None else apply_nearest(nonamb, plan),
-                             K=plan.intrinsics(fr.K), world_from_cam=fr.world_from_cam,
-                             is_metric=m["is_metric"], is_synthetic=m["is_synthetic"],
-                             dataset=m["dataset"], scene=m["scene"], frame=m["frame"]))
-    return out
+        depth = nonamb = None
+        if m.get("has_depth") or NONAMBIGUOUS_MASK in m.get("masks", ()):
+            rows, cols = nearest_indices(plan)
+        if m.get("has_depth"):
+            try:
+                part = io.decode_exr_rows(_field(fields, m, fmt.DEPTH_FIELD), io.EXR_DEPTH_CHANNEL,
+                                          int(rows[0]), int(rows[-1]) + 1)
+            except ValueError as exc:
+                raise ValueError(f"{fmt.DEPTH_FIELD}: {exc}") from exc
+            if part.shape[1] != w:
+                raise ValueError(f"{fmt.DEPTH_FIELD}: {part.shape[1]} columns, meta says width {w}")
+            depth = part[rows - rows[0]].take(cols, axis=1)  # valid = depth > 0, derived in make_view
+        if NONAMBIGUOUS_MASK in m.get("masks", ()):
+            name = fmt.mask_field(NONAMBIGUOUS_MASK)
+            try:
+                nonamb = io.decode_mask_png(_field(fields, m, name))[rows].take(cols, axis=1)
+            except (ValueError, IndexError) as exc:
+                raise ValueError(f"{name}: {exc}") from exc
+        views.append(make_view(image=image, bgr=True, depth_z=depth, valid=None, non_ambiguous=nonamb,
+                               K=plan.intrinsics(K), world_from_cam=world_from_cam,
+                               is_metric=m["is_metric"], is_synthetic=m["is_synthetic"],
+                               dataset=m["dataset"], scene=m["scene"], frame=m["frame"],
+                               out=None if out is None else out[v]))
+    return views
 
 
 class MultiViewDataset(torch.utils.data.Dataset):
@@ -226,6 +269,23 @@ class MultiViewDataset(torch.utils.data.Dataset):
         return d, int(order[(index - self.offsets[d]) % len(order)])
 
     def __getitem__(self, index) -> list[dict]:
+        return self._item(index)
+
+    def __getitems__(self, indices: list) -> list[list[dict]]:
+        """A whole batch for the DataLoader. ``DynamicBatchSampler`` batches (one resolution and view
+        count) are written in place into one ``ViewBatch`` and come back as ``CollatedViews``, which
+        ``collate_views`` passes through: no stacking copy. Other index lists give a list of items."""
+        shapes = {tuple(int(x) for x in i[1:3]) for i in indices if not np.isscalar(i)}
+        if not indices or len(shapes) != 1 or any(np.isscalar(i) for i in indices):
+            return [self._item(i) for i in indices]
+        res_index, k = shapes.pop()
+        w, h = self.config.resolutions[res_index]
+        batch = ViewBatch(len(indices), k, (h, w))
+        for i in indices:
+            batch.add(self._item(i, out=batch.slots()))
+        return CollatedViews(batch.views())
+
+    def _item(self, index, out: list[dict] | None = None) -> list[dict]:
         cfg = self.config
         if np.isscalar(index):
             index, epoch = int(index), self.epoch
@@ -242,14 +302,21 @@ class MultiViewDataset(torch.utils.data.Dataset):
             names = src.choose_frames(scene, k, rng)
             if names is not None:
                 target = cfg.resolutions[res_index]
-                frames = [decode_frame(src.shards.read_fields(scene, n), target, cfg.max_zoom) for n in names]
-                return build_views(frames, target, rng, cfg)
-            self.stats["scene_retries"] += 1
-            log.debug("%s: scene %s cannot give %d distinct connected views; drawing another scene "
-                      "(%d retries so far)", src.name, scene, k, self.stats["scene_retries"])
+                try:
+                    samples = [src.shards.read_fields(scene, n) for n in names]
+                    return build_views(samples, target, rng, cfg, out=out)
+                except (ValueError, OSError) as exc:  # a corrupt frame costs one item's draw, not the run
+                    self.stats["corrupt"] += 1
+                    log.warning("%s: skipping scene %s for this item, a frame of %s failed to read or decode "
+                                "(%d so far on this worker): %s", src.name, scene, names, self.stats["corrupt"], exc)
+            else:
+                self.stats["scene_retries"] += 1
+                log.debug("%s: scene %s cannot give %d distinct connected views; drawing another scene "
+                          "(%d retries so far)", src.name, scene, k, self.stats["scene_retries"])
             scene_index = int(rng.integers(len(src.scenes)))
         raise RuntimeError(f"{src.name}: no scene gave {k} distinct connected views in "
-                           f"{cfg.max_scene_retries + 1} tries (lower num_views or min_overlap)")
+                           f"{cfg.max_scene_retries + 1} tries that could be read (lower num_views or "
+                           f"min_overlap; {self.stats['corrupt']} corrupt frames so far)")
 
 
 class DynamicBatchSampler(torch.utils.data.Sampler):

@@ -25,9 +25,9 @@ source), then draws up to ``sets_per_visit`` view sets from that buffer, decodin
 frames, before moving on. A scene longer than the buffer is visited as several windows.
 
 **Batches.** Each batch draws one resolution and one view count k, holds
-``max(1, images_per_batch // k)`` view sets, each from the source drawn by weight, and is
-collated (``datasets.views.collate_views``). Batch j of a worker uses a generator seeded by
-(seed, epoch, rank, worker, j), so the same seed, epoch, rank and worker count give the same
+``max(1, images_per_batch // k)`` view sets, each from the source drawn by weight, decoded
+straight into one ``datasets.views.ViewBatch`` (the ``collate_views`` layout, without the copy
+that stacking costs). Batch j of a worker uses a generator seeded by (seed, epoch, rank, worker, j), so the same seed, epoch, rank and worker count give the same
 batches; global batch g comes from worker g mod n_workers (the DataLoader's round-robin).
 ``set_epoch(epoch, start_step)`` resumes at a step: batches before it are skipped without decoding
 (the streams are still read to reach the same position).
@@ -51,8 +51,8 @@ import torch
 from . import format as fmt
 from . import manifest as mf
 from . import walk, wds
-from .multiview import LoaderConfig, SceneSource, build_views, decode_frame
-from .views import collate_views
+from .multiview import LoaderConfig, SceneSource, build_views
+from .views import ViewBatch
 
 log = logging.getLogger(__name__)
 
@@ -244,24 +244,25 @@ class StreamingMultiView(torch.utils.data.IterableDataset):
             batch_rng = np.random.default_rng([cfg.seed, epoch, self.rank, worker, 2, j])
             res = cfg.resolutions[int(batch_rng.integers(len(cfg.resolutions)))]
             k = int(batch_rng.integers(cfg.num_views[0], cfg.num_views[1] + 1))
-            size, items, drawn = max(1, self.images_per_batch // k), [], 0
+            size, drawn = max(1, self.images_per_batch // k), 0
+            batch = ViewBatch(size, k, (res[1], res[0])) if j >= skip else None
             while drawn < size:
                 picked = next_set(k)
                 if picked is None:
                     return  # sources exhausted (not resampled, no batches_per_epoch): drop the partial batch
-                if j < skip:  # resuming: advance the streams without decoding
+                if batch is None:  # resuming: advance the streams without decoding
                     drawn += 1
                     continue
                 _, chunk, idx = picked
-                try:
-                    frames = [decode_frame(chunk.frames[i][1], res, cfg.max_zoom) for i in idx]
+                try:  # decoded straight into the batch's tensors: no collation copy
+                    views = build_views([chunk.frames[i][1] for i in idx], res, batch_rng, cfg, out=batch.slots())
                 except ValueError as exc:
                     self._skip(ValueError(f"{chunk.scene}: {exc}"))
                     continue
-                items.append(build_views(frames, res, batch_rng, cfg))
+                batch.add(views)
                 drawn += 1
-            if j >= skip:
-                yield collate_views(items)
+            if batch is not None:
+                yield batch.views()
             j += 1
 
 

@@ -36,8 +36,8 @@ import torch
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 # (x / 255 - mean) / std as one multiply-add per channel.
-_SCALE_NP = np.array([1 / (255 * s) for s in IMAGENET_STD], np.float32)
-_OFFSET_NP = np.array([-m / s for m, s in zip(IMAGENET_MEAN, IMAGENET_STD)], np.float32)
+_SCALE = [1 / (255 * s) for s in IMAGENET_STD]
+_OFFSET = [-m / s for m, s in zip(IMAGENET_MEAN, IMAGENET_STD)]
 
 TENSOR_KEYS = ("img", "depth_z", "valid_mask", "non_ambiguous_mask", "K", "world_from_cam", "true_shape")
 FLAG_KEYS = ("is_metric", "is_synthetic", "has_depth")
@@ -45,18 +45,25 @@ NAME_KEYS = ("dataset", "scene", "frame")
 VIEW_KEYS = TENSOR_KEYS + FLAG_KEYS + NAME_KEYS
 
 
-def normalise_image(image: np.ndarray, *, bgr: bool = False) -> torch.Tensor:
-    """(H, W, 3) uint8 RGB (BGR if ``bgr``) -> (3, H, W) float32 RGB normalised with the ImageNet mean/std."""
+def normalise_image(image: np.ndarray, *, bgr: bool = False, out: torch.Tensor | None = None) -> torch.Tensor:
+    """(H, W, 3) uint8 RGB (BGR if ``bgr``) -> (3, H, W) float32 RGB normalised with the ImageNet mean/std.
+
+    ``out``: a contiguous (3, H, W) float32 CPU tensor to write into (a slot of a ``ViewBatch``).
+    """
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"image must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
+    shape = (3,) + image.shape[:2]
+    if out is None:
+        out = torch.empty(shape, dtype=torch.float32)
+    elif tuple(out.shape) != shape or out.dtype != torch.float32 or not out.is_contiguous():
+        raise ValueError(f"out must be a contiguous float32 {shape} tensor, got {tuple(out.shape)} {out.dtype}")
     planes = cv2.split(image)  # the fast HWC -> CHW transpose
     if bgr:
         planes = planes[::-1]
-    out = np.empty((3,) + image.shape[:2], np.float32)
-    for c, plane in enumerate(planes):  # uint8 -> scaled float32 in one pass per contiguous plane
-        np.multiply(plane, _SCALE_NP[c], out=out[c], casting="unsafe")
-        out[c] += _OFFSET_NP[c]
-    return torch.from_numpy(out)
+    dst = out.numpy()
+    for c, plane in enumerate(planes):  # uint8 -> scaled float32 in one pass per plane
+        cv2.addWeighted(plane, _SCALE[c], plane, 0.0, _OFFSET[c], dst=dst[c], dtype=cv2.CV_32F)
+    return out
 
 
 def denormalise_image(img: torch.Tensor) -> np.ndarray:
@@ -67,10 +74,21 @@ def denormalise_image(img: torch.Tensor) -> np.ndarray:
     return x.permute(1, 2, 0).numpy()
 
 
+def view_slots(h: int, w: int) -> dict[str, torch.Tensor]:
+    """Fresh, uninitialised tensors for one view's ``TENSOR_KEYS`` at H x W (what ``make_view`` fills)."""
+    return {"img": torch.empty((3, h, w), dtype=torch.float32),
+            "depth_z": torch.empty((h, w), dtype=torch.float32),
+            "valid_mask": torch.empty((h, w), dtype=torch.bool),
+            "non_ambiguous_mask": torch.empty((h, w), dtype=torch.bool),
+            "K": torch.empty((3, 3), dtype=torch.float32),
+            "world_from_cam": torch.empty((4, 4), dtype=torch.float32),
+            "true_shape": torch.empty((2,), dtype=torch.int64)}
+
+
 def make_view(*, image: np.ndarray, depth_z: np.ndarray | None, valid: np.ndarray | None,
               non_ambiguous: np.ndarray | None, K: np.ndarray, world_from_cam: np.ndarray,
               is_metric: bool, is_synthetic: bool, dataset: str, scene: str, frame: str,
-              bgr: bool = False) -> dict:
+              bgr: bool = False, out: dict[str, torch.Tensor] | None = None) -> dict:
     """One unbatched view dict from arrays already cropped and resized to the output size.
 
     Args:
@@ -80,50 +98,130 @@ def make_view(*, image: np.ndarray, depth_z: np.ndarray | None, valid: np.ndarra
         non_ambiguous: (H, W) bool, or None (then all true).
         K: (3, 3) pinhole pixels for this H x W image, centre-at-integer.
         world_from_cam: (4, 4) camera-to-world, OpenCV axes.
+        out: tensors to write into, shaped as ``view_slots(H, W)`` gives them (e.g. one item's
+            slots of a ``ViewBatch``); None allocates new ones.
     """
     h, w = image.shape[:2]
-    has_depth = depth_z is not None
-    if depth_z is None:
-        depth_z = np.zeros((h, w), np.float32)
-        valid = np.zeros((h, w), bool)
-    elif valid is None:
-        valid = depth_z > 0  # depth is already 0 wherever this is false: no masking pass needed
-        depth_z = np.ascontiguousarray(depth_z, dtype=np.float32)
-    else:
-        depth_z = np.where(valid, depth_z, 0).astype(np.float32)
-    if non_ambiguous is None:
-        non_ambiguous = np.ones((h, w), bool)
     for name, a in (("depth_z", depth_z), ("valid", valid), ("non_ambiguous", non_ambiguous)):
-        if a.shape != (h, w):
+        if a is not None and a.shape != (h, w):
             raise ValueError(f"{name} is {a.shape}, image is {(h, w)}")
-    return {
-        "img": normalise_image(image, bgr=bgr),
-        "depth_z": torch.from_numpy(depth_z),
-        "valid_mask": torch.from_numpy(np.ascontiguousarray(valid, dtype=bool)),
-        "non_ambiguous_mask": torch.from_numpy(np.ascontiguousarray(non_ambiguous, dtype=bool)),
-        "K": torch.from_numpy(np.asarray(K, dtype=np.float32).reshape(3, 3).copy()),
-        "world_from_cam": torch.from_numpy(np.asarray(world_from_cam, dtype=np.float32).reshape(4, 4).copy()),
-        "true_shape": torch.tensor([h, w], dtype=torch.int64),
-        "is_metric": bool(is_metric),
-        "is_synthetic": bool(is_synthetic),
-        "has_depth": has_depth,
-        "dataset": dataset,
-        "scene": scene,
-        "frame": frame,
-    }
+    t = view_slots(h, w) if out is None else out
+    normalise_image(image, bgr=bgr, out=t["img"])
+    depth_np, valid_np = t["depth_z"].numpy(), t["valid_mask"].numpy()
+    if depth_z is None:
+        depth_np.fill(0)
+        valid_np.fill(False)
+    elif valid is None:
+        np.copyto(depth_np, depth_z, casting="same_kind")  # already 0 wherever depth is invalid
+        np.greater(depth_np, 0, out=valid_np)
+    else:
+        np.copyto(valid_np, valid, casting="unsafe")
+        np.copyto(depth_np, depth_z, casting="same_kind")
+        np.copyto(depth_np, 0, where=~valid_np)  # not a multiply: invalid depth may be NaN or inf
+    if non_ambiguous is None:
+        t["non_ambiguous_mask"].fill_(True)
+    else:
+        np.copyto(t["non_ambiguous_mask"].numpy(), non_ambiguous, casting="unsafe")
+    t["K"].numpy()[...] = np.reshape(K, (3, 3))
+    t["world_from_cam"].numpy()[...] = np.reshape(world_from_cam, (4, 4))
+    t["true_shape"].numpy()[...] = (h, w)
+    view = dict(t)
+    view.update(is_metric=bool(is_metric), is_synthetic=bool(is_synthetic), has_depth=depth_z is not None,
+                dataset=dataset, scene=scene, frame=frame)
+    return view
+
+
+class ViewBatch:
+    """A batch of ``size`` items x ``n_views`` views of H x W, written in place.
+
+    ``slots()`` hands out the next item's tensors (views into the batch tensors) for ``make_view(out=)``;
+    ``add(views)`` records that item. ``views()`` gives exactly what ``collate_views`` gives for the
+    same items, without the copy that stacking costs (about 3 MB per 518 px view). Inside a
+    DataLoader worker the batch lives in shared memory, as ``default_collate`` does, so handing it
+    to the main process copies nothing either.
+    """
+
+    def __init__(self, size: int, n_views: int, hw: tuple[int, int]):
+        if size < 1 or n_views < 1:
+            raise ValueError(f"a batch needs size >= 1 and n_views >= 1, got {size}, {n_views}")
+        h, w = hw
+        shared = torch.utils.data.get_worker_info() is not None
+        self.size, self.n_views, self.hw = size, n_views, (h, w)
+        self._tensors = [{k: _batch_tensor(v, size, shared) for k, v in view_slots(h, w).items()}
+                         for _ in range(n_views)]
+        self._rest: list[list[dict]] = []  # per item: per view, the flag and name entries
+
+    def __len__(self) -> int:
+        return len(self._rest)
+
+    def slots(self) -> list[dict[str, torch.Tensor]]:
+        """The next item's tensors, one dict per view; reusable until ``add`` is called."""
+        if len(self._rest) >= self.size:
+            raise ValueError(f"the batch is full ({self.size} items)")
+        b = len(self._rest)
+        return [{k: t[b] for k, t in view.items()} for view in self._tensors]
+
+    def add(self, views: list[dict]) -> None:
+        """Record the item whose views ``make_view`` wrote into the last ``slots()``."""
+        if len(views) != self.n_views:
+            raise ValueError(f"item has {len(views)} views, the batch {self.n_views}")
+        b = len(self._rest)
+        for view, tensors in zip(views, self._tensors):
+            if view["img"].data_ptr() != tensors["img"][b].data_ptr():
+                raise ValueError("views were not written into this batch's slots")
+        self._rest.append([{k: view[k] for k in FLAG_KEYS + NAME_KEYS} for view in views])
+
+    def views(self) -> list[dict]:
+        """V dicts batched over the items added (the ``collate_views`` layout)."""
+        n = len(self._rest)
+        if n == 0:
+            raise ValueError("cannot collate an empty batch")
+        out = []
+        for v, tensors in enumerate(self._tensors):
+            batch = {k: t[:n] for k, t in tensors.items()}
+            rest = [item[v] for item in self._rest]
+            batch.update({k: torch.tensor([bool(x[k]) for x in rest], dtype=torch.bool) for k in FLAG_KEYS})
+            batch.update({k: [str(x[k]) for x in rest] for k in NAME_KEYS})
+            out.append(batch)
+        return out
+
+
+def _batch_tensor(like: torch.Tensor, size: int, shared: bool) -> torch.Tensor:
+    """An uninitialised (size, *like.shape) tensor, in shared memory when ``shared``."""
+    shape = (size,) + tuple(like.shape)
+    if not shared:
+        return torch.empty(shape, dtype=like.dtype)
+    # What default_collate does in a worker: allocate the shared storage directly.
+    storage = like._typed_storage()._new_shared(size * like.numel(), device=like.device)
+    return like.new(storage).resize_(shape)
+
+
+class CollatedViews(list):
+    """A batch already in the ``collate_views`` layout (from ``ViewBatch.views()``); collating it is a no-op."""
 
 
 def collate_views(items: list[list[dict]]) -> list[dict]:
-    """B items of V view dicts -> V dicts batched over B (see the module docstring)."""
+    """B items of V view dicts -> V dicts batched over B (see the module docstring).
+
+    A ``CollatedViews`` (a batch built in place by ``ViewBatch``) is returned as it is.
+    """
+    if isinstance(items, CollatedViews):
+        return list(items)
     if not items:
         raise ValueError("cannot collate an empty batch")
     n_views = len(items[0])
     if any(len(item) != n_views for item in items):
         raise ValueError(f"items have different view counts: {sorted({len(i) for i in items})}")
+    shared = torch.utils.data.get_worker_info() is not None
     out = []
     for v in range(n_views):
         views = [item[v] for item in items]
-        batch = {k: torch.stack([x[k] for x in views]) for k in TENSOR_KEYS}
+        batch = {}
+        for k in TENSOR_KEYS:
+            first = views[0][k]
+            if any(x[k].shape != first.shape for x in views):
+                raise ValueError(f"view {v}: {k} shapes differ across items: {sorted({tuple(x[k].shape) for x in views})}")
+            batch[k] = torch.stack([x[k] for x in views], out=_batch_tensor(first, len(views), shared))
         batch.update({k: torch.tensor([bool(x[k]) for x in views], dtype=torch.bool) for k in FLAG_KEYS})
         batch.update({k: [str(x[k]) for x in views] for k in NAME_KEYS})
         out.append(batch)

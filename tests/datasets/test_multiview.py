@@ -228,14 +228,15 @@ def test_score_cache_is_bounded_and_does_not_change_samples(tmp_path):
 def test_reduced_jpeg_decoding_keeps_the_camera_exact(tmp_path, width, expected_reduction):
     """Large JPEGs for small views are decoded at 1/2..1/8 scale; the output K still fits the pixels
     better than any principal point shifted by 0.1..0.5 px, and the view still looks like the scene."""
-    from datasets.multiview import decode_frame
+    from datasets.multiview import decode_bgr, read_meta
     from datasets.reader import ShardDataset
 
     folder, truth = make_dataset(str(tmp_path), n_scenes=1, n_frames=3, width=width, height=width * 3 // 4,
                                  covisibility="none")
     shards = ShardDataset(folder)
     scene = shards.scene_names()[0]
-    _, bgr, r = decode_frame(shards.read_fields(scene, shards.scene(scene).frame_names[0]), (42, 28))
+    fields = shards.read_fields(scene, shards.scene(scene).frame_names[0])
+    bgr, r = decode_bgr(fields, read_meta(fields), (42, 28))
     assert r == expected_reduction and bgr.shape[1] == width // r
     ds = MultiViewDataset([(folder, 3)], config(resolutions=[(42, 28)], num_views=(2, 2), augment=None, max_zoom=0.0))
     shifts = np.round(np.linspace(-0.5, 0.5, 11), 2)
