@@ -6,8 +6,10 @@
     loader = DataLoader(ds, batch_size=None, num_workers=8)   # items are already collated batches
     for epoch in ...: ds.set_epoch(epoch); for views in loader: ...
 
-Shards go through ``datasets.wds`` (webdataset with our own decoders only; no ``.decode()`` stage,
-so no pickle; unknown members are ignored by ``decode_fields``). The manifest and covisibility of a
+Shards are opened through ``datasets.wds`` (webdataset's ``gopen``: local paths, HTTP(S) through
+curl, ``pipe:`` commands) and read by ``tarfiles.iter_samples``, one read per header and per member;
+only our own decoders run on the bytes (no webdataset ``.decode()`` stage, so no pickle) and
+unknown members are ignored. The manifest and covisibility of a
 source are read from a small local ``folder`` (copy ``index.json`` and ``covisibility/`` next to the
 job); without covisibility a scene uses temporal neighbours, as in the random-access loader.
 
@@ -50,8 +52,9 @@ import torch
 
 from . import format as fmt
 from . import manifest as mf
-from . import walk, wds
+from . import tarfiles, walk, wds
 from .multiview import LoaderConfig, SceneSource, build_views
+from .reader import split_fields
 from .views import ViewBatch
 
 log = logging.getLogger(__name__)
@@ -145,18 +148,35 @@ class StreamingMultiView(torch.utils.data.IterableDataset):
         log.warning("skipping corrupt shard data (%d so far on this worker): %s", self.stats["corrupt"], exn)
         return True
 
+    def _samples(self, url: str):
+        """(key, {field: bytes}) of each sample of one shard, read front to back. A shard that cannot
+        be opened, or goes bad part-way, is reported (``_skip``) and its remaining samples dropped;
+        the samples before the damage are kept."""
+        stream = None
+        try:
+            stream = wds.open_shard(url)
+            for key, members in tarfiles.iter_samples(stream):
+                yield key, split_fields(members)
+        except (ValueError, OSError) as exc:
+            self._skip(ValueError(f"{url}: {exc}"))
+        finally:
+            if stream is not None:
+                try:
+                    stream.close()
+                except OSError as exc:  # a pipe closed early exits non-zero; nothing was lost
+                    log.debug("%s: closing: %s", url, exc)
+
     def _chunks(self, source_index: int, worker: int, n_workers: int, epoch: int):
         """Scene visits of one source: ``_Chunk`` of at most ``max_buffered_frames`` frames."""
         urls = self.worker_shards(source_index, worker, n_workers, epoch)
         scene, frames = None, []
         for shard_number, url in enumerate(urls, 1):
-            for sample in wds.raw_samples([url], handler=self._skip, nodesplitter=None, workersplitter=None):
-                fields = wds.sample_fields(sample)
+            for key, fields in self._samples(url):
                 try:
                     meta = json.loads(fields[fmt.META_FIELD])
                     name, this_scene, split = meta["frame"], meta["scene"], meta.get("split")
                 except (KeyError, ValueError) as exc:
-                    self._skip(ValueError(f"{sample.get('__key__')} @ {url}: bad {fmt.META_FIELD} ({exc})"))
+                    self._skip(ValueError(f"{key} @ {url}: bad {fmt.META_FIELD} ({exc})"))
                     continue
                 if self.config.split is not None and split != self.config.split:
                     continue

@@ -83,6 +83,109 @@ def parse_sample(span: bytes) -> dict[str, bytes]:
         raise ValueError(f"corrupt tar span: {exc}") from exc
 
 
+# ---------------------------------------------------------------- streaming reads
+
+_REGULAR = (b"0", b"\0", b"7")  # regular file, old-style regular file, contiguous file
+_MAX_META = 1 << 20  # a pax or GNU long-name record larger than this is not a header we wrote
+
+
+def _number(field: bytes, what: str) -> int:
+    """A tar numeric field: NUL/space-terminated octal, or GNU base-256 when the top bit is set."""
+    if field[0] & 0x80:
+        n = int.from_bytes(field[1:], "big")
+        return n - (1 << (8 * len(field) - 8)) if field[0] & 0x40 else n
+    text = field.split(b"\0", 1)[0].strip()
+    try:
+        return int(text, 8) if text else 0
+    except ValueError:
+        raise ValueError(f"tar header has a bad {what} field {field!r}") from None
+
+
+def _read_exact(stream, n: int, what: str) -> bytes:
+    data = stream.read(n)
+    if len(data) != n:
+        raise ValueError(f"tar truncated: {len(data)} of {n} bytes of {what}")
+    return data
+
+
+def _pax_records(data: bytes) -> dict[str, str]:
+    """The ``length key=value\n`` records of a pax extended header."""
+    out, i = {}, 0
+    while i < len(data) and data[i:i + 1] != b"\0":
+        space = data.index(b" ", i)
+        length = int(data[i:space])
+        if length <= 0:
+            raise ValueError("tar pax record with a bad length")
+        key, _, value = data[space + 1:i + length - 1].partition(b"=")
+        out[key.decode("utf-8")] = value.decode("utf-8")
+        i += length
+    return out
+
+
+def iter_members(stream):
+    """(name, bytes) of each regular-file member of a tar read front to back from ``stream``.
+
+    For streaming shards (a file, an HTTP body, a pipe): each header is one 512-byte read and each
+    member's data one read, instead of ``tarfile``'s 10 KiB record reads. Understands what tar
+    writers emit for long names (pax ``path``/``size`` records, GNU ``././@LongLink``); skips
+    directories, links and other non-files. Raises ValueError on a bad header checksum, an
+    unreadable field or truncated data; stops at the end-of-archive block or at a clean EOF.
+    """
+    pending: dict[str, str] = {}
+    while True:
+        header = stream.read(BLOCK)
+        if not header:
+            return
+        if len(header) != BLOCK:
+            raise ValueError(f"tar truncated: a {len(header)}-byte header block")
+        if header == b"\0" * BLOCK:
+            return  # end of archive (the second zero block need not be read)
+        stored = _number(header[148:156], "checksum")
+        blank = header[:148] + b" " * 8 + header[156:]
+        if stored != sum(blank) and stored != sum(b - 256 if b > 127 else b for b in blank):  # signed: old tars
+            raise ValueError(f"tar header checksum mismatch (stored {stored}, computed {sum(blank)})")
+        size = _number(header[124:136], "size")
+        kind = header[156:157]
+        name = header[:100].split(b"\0", 1)[0]
+        if header[257:263] == b"ustar\0" and header[345]:  # POSIX prefix field
+            name = header[345:500].split(b"\0", 1)[0] + b"/" + name
+        name = name.decode("utf-8", "surrogateescape")
+        if kind in (b"x", b"L") and size > _MAX_META:
+            raise ValueError(f"tar {kind.decode()} header of {size} bytes")
+        if kind not in _REGULAR:  # metadata for the next member, or something to skip
+            data = _read_exact(stream, size + (-size) % BLOCK, f"a {kind!r} member")[:size]
+            if kind == b"x":
+                pending.update(_pax_records(data))
+            elif kind == b"L":
+                pending["path"] = data.split(b"\0", 1)[0].decode("utf-8", "surrogateescape")
+            continue
+        if "size" in pending:
+            size = int(pending["size"])
+        name = pending.get("path", name)
+        pending = {}
+        data = _read_exact(stream, size, f"member {name}")
+        if size % BLOCK:
+            _read_exact(stream, BLOCK - size % BLOCK, f"the padding of member {name}")
+        yield name, data
+
+
+def iter_samples(stream):
+    """(key, {member name: bytes}) of each sample: consecutive members sharing a key, webdataset's
+    grouping (the key is the path up to the first dot of the file name)."""
+    key, members = None, {}
+    for name, data in iter_members(stream):
+        folder, _, base = name.rpartition("/")
+        stem = base.split(".", 1)[0]
+        k = f"{folder}/{stem}" if folder else stem
+        if k != key and members:
+            yield key, members
+            members = {}
+        key = k
+        members[name] = data
+    if members:
+        yield key, members
+
+
 def file_sha256(path: str, chunk: int = 1 << 22) -> str:
     sha = hashlib.sha256()
     with open(path, "rb") as f:

@@ -26,6 +26,12 @@ def raw_samples(urls, *, shardshuffle=False, nodesplitter=None, workersplitter=s
                           seed=seed, empty_check=False, **kwargs)
 
 
+def open_shard(url: str):
+    """A readable binary stream of one shard: a local path, ``file:``, ``http(s)://`` (through curl),
+    ``pipe:command`` and webdataset's other schemes, via ``webdataset.gopen``."""
+    return wds.gopen(url, "rb")
+
+
 def sample_fields(sample: dict) -> dict[str, bytes]:
     """Drop webdataset's ``__key__``/``__url__`` entries, keeping only the member fields."""
     return {k: v for k, v in sample.items() if not k.startswith("__")}

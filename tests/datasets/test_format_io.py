@@ -131,3 +131,79 @@ def test_non_rgb_image_bytes_are_stored_as_rgb():
         image = dict(members)[[k for k, _ in members if k.startswith("image.")][0]]
         assert io.is_plain_rgb(image)
         assert '"to_rgb8"' in dict(members)["meta.json"].decode()
+
+
+@pytest.mark.parametrize("exr_bytes", [True, False])
+def test_exr_rows_decode_only_the_asked_rows_exactly(tmp_path, exr_bytes):
+    rng = np.random.default_rng(3)
+    depth = (rng.random((70, 33)) * 50).astype(np.float32)
+    depth[5:9] = 0
+    data = io.encode_exr_depth(depth)
+    src = data
+    if not exr_bytes:
+        src = tmp_path / "d.exr"
+        src.write_bytes(data)
+    for first, stop in [(0, 70), (0, 1), (69, 70), (15, 17), (16, 32), (3, 61)]:
+        np.testing.assert_array_equal(io.decode_exr_rows(src, "Z", first, stop), depth[first:stop])
+    for first, stop in [(0, 71), (-1, 3), (4, 4)]:
+        with pytest.raises(ValueError, match="outside the EXR's 70 rows"):
+            io.decode_exr_rows(data, "Z", first, stop)
+    with pytest.raises(ValueError, match="no channel 'Q'"):
+        io.decode_exr_rows(data, "Q", 0, 3)
+    with pytest.raises(ValueError, match="unreadable EXR"):
+        io.decode_exr_rows(data[:400], "Z", 0, 3)
+
+
+def _tar(members, fmt_):
+    import io as pyio
+    import tarfile
+    buf = pyio.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w", format=fmt_) as tf:
+        for name, data in members:
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tf.addfile(info, pyio.BytesIO(data))
+        d = tarfile.TarInfo("some/dir")
+        d.type = tarfile.DIRTYPE
+        tf.addfile(d)
+    return buf.getvalue()
+
+
+@pytest.mark.parametrize("fmt_", ["pax", "gnu", "ustar"])
+def test_stream_tar_reader_agrees_with_tarfile(fmt_):
+    import io as pyio
+    import tarfile
+    from datasets import tarfiles
+    long = "d" * 90 + "/" + "k" * 120  # needs a pax path, a GNU long name, or the ustar prefix
+    if fmt_ == "ustar":
+        long = "d" * 140 + "/" + "k" * 90
+    members = [("a/s1.meta.json", b"{}"), ("a/s1.image.jpg", b"x" * 513), (f"{long}.depth.exr", b""),
+               (f"{long}.valid.png", bytes(range(256)) * 5), ("s3.json", b"1" * 512), ("é.txt", "ü".encode())]
+    fmt_ = {"pax": tarfile.PAX_FORMAT, "gnu": tarfile.GNU_FORMAT, "ustar": tarfile.USTAR_FORMAT}[fmt_]
+    data = _tar(members, fmt_)
+    assert list(tarfiles.iter_members(pyio.BytesIO(data))) == members
+    samples = list(tarfiles.iter_samples(pyio.BytesIO(data)))
+    assert [k for k, _ in samples] == ["a/s1", long, "s3", "é"]
+    assert samples[1][1] == dict(members[2:4])
+    # what our shard writer emits reads back the same
+    ours = tarfiles.sample_bytes("x" * 150, [("meta.json", b"{}"), ("depth.exr", b"\0" * 700)]) + tarfiles.END_OF_ARCHIVE
+    assert list(tarfiles.iter_samples(pyio.BytesIO(ours))) == [("x" * 150, {"x" * 150 + ".meta.json": b"{}",
+                                                                            "x" * 150 + ".depth.exr": b"\0" * 700})]
+
+
+def test_stream_tar_reader_rejects_damage():
+    import io as pyio
+    import tarfile
+    from datasets import tarfiles
+    data = _tar([("s.meta.json", b"{}" * 300), ("s.image.jpg", b"y" * 2000)], tarfile.USTAR_FORMAT)
+    bad = bytearray(data)
+    bad[3] ^= 0xFF  # a flipped byte in the first header
+    with pytest.raises(ValueError, match="checksum mismatch"):
+        list(tarfiles.iter_members(pyio.BytesIO(bytes(bad))))
+    got = []
+    with pytest.raises(ValueError, match="truncated"):
+        for m in tarfiles.iter_members(pyio.BytesIO(data[:1536 + 512 + 188])):  # inside the 2nd member
+            got.append(m)
+    assert got == [("s.meta.json", b"{}" * 300)]  # what came before the damage is kept
+    with pytest.raises(ValueError, match="truncated: a 100-byte header"):
+        list(tarfiles.iter_members(pyio.BytesIO(data[:1536 + 100])))
