@@ -37,7 +37,7 @@ from . import format as fmt
 from . import io
 from .crops import apply_image, aspect_resolutions, jpeg_reduction, nearest_indices, plan_crop
 from .reader import ShardDataset
-from .views import CollatedViews, ViewBatch, make_view
+from .views import CollatedViews, ViewBatch, make_view, view_slots
 
 log = logging.getLogger(__name__)
 
@@ -202,6 +202,7 @@ def build_views(samples: list[dict[str, bytes]], target: tuple[int, int], rng: n
         image = apply_image(bgr, plan, reduction)
         if config.augment is not None:
             image = config.augment(image, photo_rng, bgr=True)
+        slots = view_slots(target[1], target[0]) if out is None else out[v]
         depth = nonamb = None
         if m.get("has_depth") or NONAMBIGUOUS_MASK in m.get("masks", ()):
             rows, cols = nearest_indices(plan)
@@ -213,7 +214,8 @@ def build_views(samples: list[dict[str, bytes]], target: tuple[int, int], rng: n
                 raise ValueError(f"{fmt.DEPTH_FIELD}: {exc}") from exc
             if part.shape[1] != w:
                 raise ValueError(f"{fmt.DEPTH_FIELD}: {part.shape[1]} columns, meta says width {w}")
-            depth = part[rows - rows[0]].take(cols, axis=1)  # valid = depth > 0, derived in make_view
+            # Gathered straight into the view's tensor; valid = depth > 0 is derived in make_view.
+            depth = np.take(np.take(part, rows - rows[0], axis=0), cols, axis=1, out=slots["depth_z"], mode="clip")
         if NONAMBIGUOUS_MASK in m.get("masks", ()):
             name = fmt.mask_field(NONAMBIGUOUS_MASK)
             try:
@@ -223,8 +225,7 @@ def build_views(samples: list[dict[str, bytes]], target: tuple[int, int], rng: n
         views.append(make_view(image=image, bgr=True, depth_z=depth, valid=None, non_ambiguous=nonamb,
                                K=plan.intrinsics(K), world_from_cam=world_from_cam,
                                is_metric=m["is_metric"], is_synthetic=m["is_synthetic"],
-                               dataset=m["dataset"], scene=m["scene"], frame=m["frame"],
-                               out=None if out is None else out[v]))
+                               dataset=m["dataset"], scene=m["scene"], frame=m["frame"], out=slots))
     return views
 
 

@@ -45,25 +45,25 @@ NAME_KEYS = ("dataset", "scene", "frame")
 VIEW_KEYS = TENSOR_KEYS + FLAG_KEYS + NAME_KEYS
 
 
-def normalise_image(image: np.ndarray, *, bgr: bool = False, out: torch.Tensor | None = None) -> torch.Tensor:
+def normalise_image(image: np.ndarray, *, bgr: bool = False, out: np.ndarray | None = None) -> torch.Tensor:
     """(H, W, 3) uint8 RGB (BGR if ``bgr``) -> (3, H, W) float32 RGB normalised with the ImageNet mean/std.
 
-    ``out``: a contiguous (3, H, W) float32 CPU tensor to write into (a slot of a ``ViewBatch``).
+    ``out``: a C-contiguous (3, H, W) float32 array to write into (a ``ViewBatch`` slot); the
+    returned tensor shares its memory.
     """
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"image must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
     shape = (3,) + image.shape[:2]
     if out is None:
-        out = torch.empty(shape, dtype=torch.float32)
-    elif tuple(out.shape) != shape or out.dtype != torch.float32 or not out.is_contiguous():
-        raise ValueError(f"out must be a contiguous float32 {shape} tensor, got {tuple(out.shape)} {out.dtype}")
+        out = np.empty(shape, np.float32)
+    elif out.shape != shape or out.dtype != np.float32 or not out.flags.c_contiguous:
+        raise ValueError(f"out must be a C-contiguous float32 {shape} array, got {out.shape} {out.dtype}")
     planes = cv2.split(image)  # the fast HWC -> CHW transpose
     if bgr:
         planes = planes[::-1]
-    dst = out.numpy()
     for c, plane in enumerate(planes):  # uint8 -> scaled float32 in one pass per plane
-        cv2.addWeighted(plane, _SCALE[c], plane, 0.0, _OFFSET[c], dst=dst[c], dtype=cv2.CV_32F)
-    return out
+        cv2.addWeighted(plane, _SCALE[c], plane, 0.0, _OFFSET[c], dst=out[c], dtype=cv2.CV_32F)
+    return torch.from_numpy(out)
 
 
 def denormalise_image(img: torch.Tensor) -> np.ndarray:
@@ -74,21 +74,24 @@ def denormalise_image(img: torch.Tensor) -> np.ndarray:
     return x.permute(1, 2, 0).numpy()
 
 
-def view_slots(h: int, w: int) -> dict[str, torch.Tensor]:
-    """Fresh, uninitialised tensors for one view's ``TENSOR_KEYS`` at H x W (what ``make_view`` fills)."""
-    return {"img": torch.empty((3, h, w), dtype=torch.float32),
-            "depth_z": torch.empty((h, w), dtype=torch.float32),
-            "valid_mask": torch.empty((h, w), dtype=torch.bool),
-            "non_ambiguous_mask": torch.empty((h, w), dtype=torch.bool),
-            "K": torch.empty((3, 3), dtype=torch.float32),
-            "world_from_cam": torch.empty((4, 4), dtype=torch.float32),
-            "true_shape": torch.empty((2,), dtype=torch.int64)}
+_SLOT_DTYPES = {"img": np.float32, "depth_z": np.float32, "valid_mask": np.bool_, "non_ambiguous_mask": np.bool_,
+                "K": np.float32, "world_from_cam": np.float32, "true_shape": np.int64}
+
+
+def _slot_shapes(h: int, w: int) -> dict[str, tuple[int, ...]]:
+    return {"img": (3, h, w), "depth_z": (h, w), "valid_mask": (h, w), "non_ambiguous_mask": (h, w),
+            "K": (3, 3), "world_from_cam": (4, 4), "true_shape": (2,)}
+
+
+def view_slots(h: int, w: int) -> dict[str, np.ndarray]:
+    """Fresh, uninitialised arrays for one view's ``TENSOR_KEYS`` at H x W (what ``make_view`` fills)."""
+    return {k: np.empty(shape, _SLOT_DTYPES[k]) for k, shape in _slot_shapes(h, w).items()}
 
 
 def make_view(*, image: np.ndarray, depth_z: np.ndarray | None, valid: np.ndarray | None,
               non_ambiguous: np.ndarray | None, K: np.ndarray, world_from_cam: np.ndarray,
               is_metric: bool, is_synthetic: bool, dataset: str, scene: str, frame: str,
-              bgr: bool = False, out: dict[str, torch.Tensor] | None = None) -> dict:
+              bgr: bool = False, out: dict[str, np.ndarray] | None = None) -> dict:
     """One unbatched view dict from arrays already cropped and resized to the output size.
 
     Args:
@@ -98,47 +101,54 @@ def make_view(*, image: np.ndarray, depth_z: np.ndarray | None, valid: np.ndarra
         non_ambiguous: (H, W) bool, or None (then all true).
         K: (3, 3) pinhole pixels for this H x W image, centre-at-integer.
         world_from_cam: (4, 4) camera-to-world, OpenCV axes.
-        out: tensors to write into, shaped as ``view_slots(H, W)`` gives them (e.g. one item's
-            slots of a ``ViewBatch``); None allocates new ones.
+        out: arrays to write into, as ``view_slots(H, W)`` gives them (or one item's slots of a
+            ``ViewBatch``); None allocates new ones. The view's tensors share their memory.
     """
     h, w = image.shape[:2]
     for name, a in (("depth_z", depth_z), ("valid", valid), ("non_ambiguous", non_ambiguous)):
         if a is not None and a.shape != (h, w):
             raise ValueError(f"{name} is {a.shape}, image is {(h, w)}")
-    t = view_slots(h, w) if out is None else out
-    normalise_image(image, bgr=bgr, out=t["img"])
-    depth_np, valid_np = t["depth_z"].numpy(), t["valid_mask"].numpy()
+    a = view_slots(h, w) if out is None else out
+    view = {"img": normalise_image(image, bgr=bgr, out=a["img"])}
+    depth_np, valid_np = a["depth_z"], a["valid_mask"]
     if depth_z is None:
         depth_np.fill(0)
         valid_np.fill(False)
     elif valid is None:
-        np.copyto(depth_np, depth_z, casting="same_kind")  # already 0 wherever depth is invalid
+        if not _same_memory(depth_z, depth_np):  # the loader gathers depth straight into the slot
+            np.copyto(depth_np, depth_z, casting="same_kind")  # already 0 wherever depth is invalid
         np.greater(depth_np, 0, out=valid_np)
     else:
         np.copyto(valid_np, valid, casting="unsafe")
         np.copyto(depth_np, depth_z, casting="same_kind")
         np.copyto(depth_np, 0, where=~valid_np)  # not a multiply: invalid depth may be NaN or inf
     if non_ambiguous is None:
-        t["non_ambiguous_mask"].fill_(True)
+        a["non_ambiguous_mask"].fill(True)
     else:
-        np.copyto(t["non_ambiguous_mask"].numpy(), non_ambiguous, casting="unsafe")
-    t["K"].numpy()[...] = np.reshape(K, (3, 3))
-    t["world_from_cam"].numpy()[...] = np.reshape(world_from_cam, (4, 4))
-    t["true_shape"].numpy()[...] = (h, w)
-    view = dict(t)
+        np.copyto(a["non_ambiguous_mask"], non_ambiguous, casting="unsafe")
+    a["K"][...] = np.reshape(K, (3, 3))
+    a["world_from_cam"][...] = np.reshape(world_from_cam, (4, 4))
+    a["true_shape"][...] = (h, w)
+    for k in TENSOR_KEYS[1:]:
+        view[k] = torch.from_numpy(a[k])
     view.update(is_metric=bool(is_metric), is_synthetic=bool(is_synthetic), has_depth=depth_z is not None,
                 dataset=dataset, scene=scene, frame=frame)
     return view
 
 
+def _same_memory(a: np.ndarray, b: np.ndarray) -> bool:
+    return (a.__array_interface__["data"][0] == b.__array_interface__["data"][0]
+            and a.shape == b.shape and a.strides == b.strides and a.dtype == b.dtype)
+
+
 class ViewBatch:
     """A batch of ``size`` items x ``n_views`` views of H x W, written in place.
 
-    ``slots()`` hands out the next item's tensors (views into the batch tensors) for ``make_view(out=)``;
-    ``add(views)`` records that item. ``views()`` gives exactly what ``collate_views`` gives for the
-    same items, without the copy that stacking costs (about 3 MB per 518 px view). Inside a
-    DataLoader worker the batch lives in shared memory, as ``default_collate`` does, so handing it
-    to the main process copies nothing either.
+    ``slots()`` hands out the next item's arrays (views into the batch tensors) for
+    ``make_view(out=)``; ``add(views)`` records that item. ``views()`` gives exactly what
+    ``collate_views`` gives for the same items, without the copy that stacking costs (about 3 MB
+    per 518 px view). Inside a DataLoader worker the batch lives in shared memory, as
+    ``default_collate`` does, so handing it to the main process copies nothing either.
     """
 
     def __init__(self, size: int, n_views: int, hw: tuple[int, int]):
@@ -147,27 +157,29 @@ class ViewBatch:
         h, w = hw
         shared = torch.utils.data.get_worker_info() is not None
         self.size, self.n_views, self.hw = size, n_views, (h, w)
-        self._tensors = [{k: _batch_tensor(v, size, shared) for k, v in view_slots(h, w).items()}
+        shapes = _slot_shapes(h, w)
+        self._tensors = [{k: _batch_tensor((size,) + shapes[k], _SLOT_DTYPES[k], shared) for k in TENSOR_KEYS}
                          for _ in range(n_views)]
+        self._arrays = [{k: t.numpy() for k, t in view.items()} for view in self._tensors]
         self._rest: list[list[dict]] = []  # per item: per view, the flag and name entries
 
     def __len__(self) -> int:
         return len(self._rest)
 
-    def slots(self) -> list[dict[str, torch.Tensor]]:
-        """The next item's tensors, one dict per view; reusable until ``add`` is called."""
+    def slots(self) -> list[dict[str, np.ndarray]]:
+        """The next item's arrays, one dict per view; reusable until ``add`` is called."""
         if len(self._rest) >= self.size:
             raise ValueError(f"the batch is full ({self.size} items)")
         b = len(self._rest)
-        return [{k: t[b] for k, t in view.items()} for view in self._tensors]
+        return [{k: a[b] for k, a in view.items()} for view in self._arrays]
 
     def add(self, views: list[dict]) -> None:
         """Record the item whose views ``make_view`` wrote into the last ``slots()``."""
         if len(views) != self.n_views:
             raise ValueError(f"item has {len(views)} views, the batch {self.n_views}")
         b = len(self._rest)
-        for view, tensors in zip(views, self._tensors):
-            if view["img"].data_ptr() != tensors["img"][b].data_ptr():
+        for view, arrays in zip(views, self._arrays):
+            if view["img"].data_ptr() != arrays["img"][b].ctypes.data:
                 raise ValueError("views were not written into this batch's slots")
         self._rest.append([{k: view[k] for k in FLAG_KEYS + NAME_KEYS} for view in views])
 
@@ -186,13 +198,12 @@ class ViewBatch:
         return out
 
 
-def _batch_tensor(like: torch.Tensor, size: int, shared: bool) -> torch.Tensor:
-    """An uninitialised (size, *like.shape) tensor, in shared memory when ``shared``."""
-    shape = (size,) + tuple(like.shape)
+def _batch_tensor(shape: tuple[int, ...], dtype, shared: bool) -> torch.Tensor:
+    """An uninitialised tensor, in shared memory when ``shared`` (what default_collate does in a worker)."""
+    like = torch.from_numpy(np.empty(0, dtype))
     if not shared:
         return torch.empty(shape, dtype=like.dtype)
-    # What default_collate does in a worker: allocate the shared storage directly.
-    storage = like._typed_storage()._new_shared(size * like.numel(), device=like.device)
+    storage = like._typed_storage()._new_shared(int(np.prod(shape)), device=like.device)
     return like.new(storage).resize_(shape)
 
 
@@ -221,7 +232,8 @@ def collate_views(items: list[list[dict]]) -> list[dict]:
             first = views[0][k]
             if any(x[k].shape != first.shape for x in views):
                 raise ValueError(f"view {v}: {k} shapes differ across items: {sorted({tuple(x[k].shape) for x in views})}")
-            batch[k] = torch.stack([x[k] for x in views], out=_batch_tensor(first, len(views), shared))
+            out_k = _batch_tensor((len(views),) + tuple(first.shape), first.numpy().dtype, shared)
+            batch[k] = torch.stack([x[k] for x in views], out=out_k)
         batch.update({k: torch.tensor([bool(x[k]) for x in views], dtype=torch.bool) for k in FLAG_KEYS})
         batch.update({k: [str(x[k]) for x in views] for k in NAME_KEYS})
         out.append(batch)
