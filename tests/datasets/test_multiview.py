@@ -1,3 +1,4 @@
+import os
 import logging
 
 import numpy as np
@@ -251,3 +252,68 @@ def test_reduced_jpeg_decoding_keeps_the_camera_exact(tmp_path, width, expected_
                     K2[axis, 2] += d
                     cost[axis, s] += np.abs(img - truth.geometry.render(K2, T, 42, 28)[0]).mean()
     assert shifts[cost[0].argmin()] == 0 and shifts[cost[1].argmin()] == 0, cost
+
+
+def test_batches_built_in_place_equal_collated_items(data):
+    """``__getitems__`` (what the DataLoader calls) writes a sampler batch straight into one
+    ViewBatch; it must equal collating the same items one by one."""
+    from datasets.views import NAME_KEYS, TENSOR_KEYS, CollatedViews
+    folder, _ = data
+    cfg = config(num_views=(2, 4), seed=2)
+    ds = MultiViewDataset([(folder, 24)], cfg)
+    sampler = DynamicBatchSampler(len(ds), cfg, images_per_batch=8)
+    batches = list(sampler)
+    assert batches
+    for indices in batches[:4]:
+        built = ds.__getitems__(indices)
+        assert isinstance(built, CollatedViews)
+        expected = collate_views([ds[i] for i in indices])
+        assert collate_views(built) == built
+        for a, b in zip(built, expected):
+            for k in TENSOR_KEYS:
+                assert torch.equal(a[k], b[k]), k
+            assert all(a[k] == b[k] for k in NAME_KEYS)
+    plain = ds.__getitems__([0, 1])  # int indices may differ in shape: plain items, collated later
+    assert not isinstance(plain, CollatedViews) and len(plain) == 2
+
+
+def test_partial_exr_decoding_equals_decoding_everything(data, monkeypatch):
+    """The loader decodes only the depth rows its crop samples; forcing the full-decode fallback
+    must give identical views."""
+    from datasets import io
+    folder, _ = data
+    cfg = config(num_views=(2, 3), max_zoom=0.3, jitter_crop=True)
+    fast = [MultiViewDataset([(folder, 10)], cfg)[i] for i in range(10)]
+    calls = []
+    real = io.decode_exr_rows
+
+    def counting(src, channel, first, stop):
+        calls.append(stop - first)
+        return real(src, channel, first, stop)
+
+    monkeypatch.setattr(io, "decode_exr_rows", counting)
+    [MultiViewDataset([(folder, 10)], cfg)[i] for i in range(10)]
+    assert calls and min(calls) < 48  # crops of 42 of 48 rows (and fewer) do skip rows
+    monkeypatch.setattr(io, "_LEGACY_EXR", False)
+    slow = [MultiViewDataset([(folder, 10)], cfg)[i] for i in range(10)]
+    for a, b in zip(fast, slow):
+        for va, vb in zip(a, b):
+            assert torch.equal(va["depth_z"], vb["depth_z"]) and torch.equal(va["img"], vb["img"])
+
+
+def test_random_access_skips_a_corrupt_frame_with_a_counted_warning(tmp_path, caplog):
+    from datasets.reader import ShardDataset
+    folder, _ = make_dataset(str(tmp_path), n_scenes=3, n_frames=6)
+    shards = ShardDataset(folder)
+    scene = shards.scene_names()[1]
+    row = next(iter(shards.frame_rows(scene).values()))
+    _, _, shard, offset, length = row
+    with open(os.path.join(folder, shard), "r+b") as f:  # scribble over the middle of the frame's members
+        f.seek(offset + length // 2)
+        f.write(b"\xff" * 2048)
+    ds = MultiViewDataset([(folder, 30)], config(num_views=(6, 6), min_overlap=0.0))
+    with caplog.at_level(logging.WARNING, logger="datasets.multiview"):
+        items = [ds[i] for i in range(len(ds))]
+    assert len(items) == 30 and ds.stats["corrupt"] >= 1
+    assert all(v["scene"] != scene for item in items for v in item)  # every 6-view set needs the bad frame
+    assert f"skipping scene {scene}" in caplog.text and row[0] in caplog.text
