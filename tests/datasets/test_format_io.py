@@ -207,3 +207,16 @@ def test_stream_tar_reader_rejects_damage():
     assert got == [("s.meta.json", b"{}" * 300)]  # what came before the damage is kept
     with pytest.raises(ValueError, match="truncated: a 100-byte header"):
         list(tarfiles.iter_members(pyio.BytesIO(data[:1536 + 100])))
+
+
+def test_parse_sample_reads_our_spans_and_rejects_damage():
+    from datasets import tarfiles
+    members = [("meta.json", b'{"a": 1}'), ("image.jpg", b"\xff\xd8" + b"j" * 1000), ("depth.exr", b"e" * 512)]
+    span = tarfiles.sample_bytes("k" * 120, members)
+    assert tarfiles.parse_sample(span) == {f"{'k' * 120}.{f}": d for f, d in members}
+    with pytest.raises(ValueError, match="corrupt tar span: tar truncated"):
+        tarfiles.parse_sample(span[:-600])
+    bad = bytearray(span)
+    bad[10] ^= 1
+    with pytest.raises(ValueError, match="corrupt tar span: .*checksum"):
+        tarfiles.parse_sample(bytes(bad))
