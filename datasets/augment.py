@@ -54,32 +54,40 @@ class Photometric:
              ) -> tuple[np.ndarray, np.ndarray | None]:
         """(possibly blurred image, (3, 4) colour map ``[A | b]`` or None): ``rgb' = A @ rgb + b`` on [0, 255]."""
         jitter, grey, blur = (rng.random() < p for p in (self.p_jitter, self.p_grayscale, self.p_blur))
-        A, b = np.eye(3), np.zeros(3)
+        T = _I4  # the colour map so far, homogeneous: [A b; 0 1]
         if jitter:
-            mean_rgb = np.array(cv2.mean(image)[:3])  # contiguous: 4x faster than a strided subsample
-            if bgr:
-                mean_rgb = mean_rgb[::-1]
+            mean = cv2.mean(image)  # contiguous: 4x faster than a strided subsample
+            mean_rgb = np.array((mean[2], mean[1], mean[0], 1.0) if bgr else (mean[0], mean[1], mean[2], 1.0))
             for op in rng.permutation(4):
                 if op == 0:
-                    M, c = np.eye(3) * rng.uniform(1 - self.brightness, 1 + self.brightness), np.zeros(3)
+                    M = _I4 * rng.uniform(1 - self.brightness, 1 + self.brightness)
+                    M[3, 3] = 1.0
                 elif op == 1:
                     f = rng.uniform(1 - self.contrast, 1 + self.contrast)
-                    grey_mean = LUMA @ (A @ mean_rgb + b)
-                    M, c = np.eye(3) * f, np.full(3, (1 - f) * grey_mean)
+                    M = _I4 * f
+                    M[3, 3] = 1.0
+                    M[:3, 3] = (1 - f) * (_LUMA4 @ (T @ mean_rgb))  # blend with the current mean grey
                 elif op == 2:
                     f = rng.uniform(1 - self.saturation, 1 + self.saturation)
-                    M, c = f * np.eye(3) + (1 - f) * np.outer(np.ones(3), LUMA), np.zeros(3)
+                    M = f * _I4 + (1 - f) * _GREY4
+                    M[3, 3] = 1.0
                 else:
-                    M, c = hue_rotation(rng.uniform(-self.hue, self.hue)), np.zeros(3)
-                A, b = M @ A, M @ b + c
+                    M = _I4.copy()
+                    M[:3, :3] = hue_rotation(rng.uniform(-self.hue, self.hue))
+                T = M @ T
         if grey:
-            G = np.outer(np.ones(3), LUMA)
-            A, b = G @ A, G @ b
+            T = _GREY4 @ T
         if blur:
             image = cv2.GaussianBlur(image, (5, 5), float(rng.uniform(*self.blur_sigma)))
         if not (jitter or grey):
             return image, None
-        return image, np.concatenate([A, b[:, None]], axis=1)
+        return image, T[:3]
+
+
+_I4 = np.eye(4)
+_LUMA4 = np.append(LUMA, 0.0)
+_GREY4 = np.eye(4)
+_GREY4[:3, :3] = np.outer(np.ones(3), LUMA)  # every channel becomes the luma grey
 
 
 def apply_colour(image: np.ndarray, colour: np.ndarray | None, *, bgr: bool = False) -> np.ndarray:
@@ -88,5 +96,8 @@ def apply_colour(image: np.ndarray, colour: np.ndarray | None, *, bgr: bool = Fa
         return image
     colour = np.asarray(colour, dtype=np.float64)
     if bgr:  # the same map with rows and columns in BGR order
-        colour = np.concatenate([colour[::-1, 2::-1], colour[::-1, 3:]], axis=1)
+        colour = colour[::-1][:, _BGR_COLUMNS]
     return cv2.transform(image, colour)
+
+
+_BGR_COLUMNS = [2, 1, 0, 3]

@@ -115,7 +115,7 @@ def make_view(*, image: np.ndarray, depth_z: np.ndarray | None, valid: np.ndarra
         depth_np.fill(0)
         valid_np.fill(False)
     elif valid is None:
-        if not _same_memory(depth_z, depth_np):  # the loader gathers depth straight into the slot
+        if depth_z is not depth_np:  # the loader gathers depth straight into the slot (np.take(out=))
             np.copyto(depth_np, depth_z, casting="same_kind")  # already 0 wherever depth is invalid
         np.greater(depth_np, 0, out=valid_np)
     else:
@@ -134,11 +134,6 @@ def make_view(*, image: np.ndarray, depth_z: np.ndarray | None, valid: np.ndarra
     view.update(is_metric=bool(is_metric), is_synthetic=bool(is_synthetic), has_depth=depth_z is not None,
                 dataset=dataset, scene=scene, frame=frame)
     return view
-
-
-def _same_memory(a: np.ndarray, b: np.ndarray) -> bool:
-    return (a.__array_interface__["data"][0] == b.__array_interface__["data"][0]
-            and a.shape == b.shape and a.strides == b.strides and a.dtype == b.dtype)
 
 
 class ViewBatch:
