@@ -21,6 +21,7 @@ CPU figure is the per-worker cost even on a machine shared with other jobs).
 from __future__ import annotations
 
 import argparse
+import itertools
 from dataclasses import replace
 import os
 import platform
@@ -58,11 +59,34 @@ def build(root: str, width: int, height: int, n_scenes: int, n_frames: int) -> s
     return summary.out_dir
 
 
-def rates(fn, n: int) -> tuple[float, float]:
-    """(per wall second, per CPU second of this process) for ``n`` things done by ``fn``."""
+def timed(fn) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of this process) that ``fn()`` took."""
     wall, cpu = time.perf_counter(), time.process_time()
     fn()
-    return n / (time.perf_counter() - wall), n / (time.process_time() - cpu)
+    return time.perf_counter() - wall, time.process_time() - cpu
+
+
+class Pairs:
+    """Loader time against decode-only time of the same frames, measured back to back.
+
+    The machine is shared and its speed drifts by 10% within seconds, so each loader unit (an item,
+    or a streamed batch) is timed right next to the decode-only loop over exactly its frames, in
+    alternating order (neither side always gets the warmer cache). The ratio of the sums is the
+    loader's speed relative to decoding; a drift slows both sides of a pair alike.
+    """
+
+    def __init__(self):
+        self.loader = np.zeros(2)  # wall, CPU
+        self.decode = np.zeros(2)
+        self.views = 0
+
+    def add(self, loader: tuple[float, float], decode: tuple[float, float], views: int) -> None:
+        self.loader += loader
+        self.decode += decode
+        self.views += views
+
+    def ratio(self, column: int = 1) -> float:  # decode time / loader time = loader speed / decode speed
+        return self.decode[column] / self.loader[column]
 
 
 def main(argv=None) -> None:
@@ -71,74 +95,82 @@ def main(argv=None) -> None:
     p.add_argument("--height", type=int, default=576)
     p.add_argument("--scenes", type=int, default=2)
     p.add_argument("--frames", type=int, default=24)
-    p.add_argument("--items", type=int, default=30, help="multi-view items per timed loop")
-    p.add_argument("--rounds", type=int, default=5, help="timed loops per mode, interleaved; the best counts")
+    p.add_argument("--items", type=int, default=30, help="multi-view items per round")
+    p.add_argument("--rounds", type=int, default=5, help="rounds per mode; the median ratio counts")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     cv2.setNumThreads(1)  # one worker = one core
     with tempfile.TemporaryDirectory() as root:
         folder = build(root, args.width, args.height, args.scenes, args.frames)
         cfg = LoaderConfig(split=None, num_views=(2, 4), seed=0)
-        ds = MultiViewDataset([(folder, args.items)], cfg)
-        ds[0]  # warm up (imports, covisibility cache)
-        picked = [(v["scene"], v["frame"]) for i in range(args.items) for v in ds[i]]
+        ds = MultiViewDataset([(folder, args.items * args.rounds)], cfg)
+        plain = MultiViewDataset([(folder, args.items * args.rounds)], replace(cfg, augment=None))
+        ds[0], plain[0]  # warm up (imports, covisibility cache)
         shards = ds.sources[0].shards
-        stream = StreamingMultiView([StreamSource.from_folder(folder)], cfg, images_per_batch=8,
-                                    batches_per_epoch=max(1, len(picked) // 8), rank=0, world_size=1)
-        stream_views = sum(len(views) * len(views[0]["scene"]) for views in stream)
 
-        def decode_only():  # the issue's baseline: the same JPEG and EXR members, our decoders
-            for scene, frame in picked:
-                fields = shards.read_fields(scene, frame)
-                io.decode_image(fields["image.jpg"])
-                io.decode_exr_depth(fields["depth.exr"])
+        def decode_only(frames, bgr: bool = False):  # the issue's baseline: the same JPEG and EXR members
+            def run():
+                for scene, frame in frames:
+                    fields = shards.read_fields(scene, frame)
+                    if bgr:  # stricter: OpenCV's own BGR output, without our RGB copy
+                        cv2.imdecode(np.frombuffer(fields["image.jpg"], np.uint8), cv2.IMREAD_COLOR)
+                    else:
+                        io.decode_image(fields["image.jpg"])
+                    io.decode_exr_depth(fields["depth.exr"])
+            return run
 
-        def decode_raw():  # stricter: OpenCV's own BGR output, without our RGB copy
-            for scene, frame in picked:
-                fields = shards.read_fields(scene, frame)
-                cv2.imdecode(np.frombuffer(fields["image.jpg"], np.uint8), cv2.IMREAD_COLOR)
-                io.decode_exr_depth(fields["depth.exr"])
+        def paired(loader_fn, frames, flip: bool, bgr: bool = False):
+            if flip:
+                d = timed(decode_only(frames, bgr))
+                return timed(loader_fn), d
+            t = timed(loader_fn)
+            return t, timed(decode_only(frames, bgr))
 
-        def random_access():
-            for i in range(args.items):
-                ds[i]
-
-        plain = MultiViewDataset([(folder, args.items)], replace(cfg, augment=None))
-        plain[0]
-
-        def random_access_no_augment():  # evaluation-style items: the same crops, no photometric work
-            for i in range(args.items):
-                plain[i]
-
-        def streaming():
-            for _ in stream:
-                pass
-
-        modes = (("decode", decode_only, len(picked)), ("raw", decode_raw, len(picked)),
-                 ("random", random_access, len(picked)),
-                 ("plain", random_access_no_augment, len(picked)),
-                 ("stream", streaming, stream_views))
-        best = {name: (0.0, 0.0) for name, _, _ in modes}
-        # Interleaved rounds, best of each: the machine is shared and the fastest run is the least
-        # disturbed. CPU time (one thread) is the per-worker cost even when other jobs compete.
-        for _ in range(args.rounds):
-            for name, fn, n in modes:
-                best[name] = tuple(max(a, b) for a, b in zip(best[name], rates(fn, n)))
+        results = {name: [] for name in ("random", "random_bgr", "plain", "stream")}
+        for r in range(args.rounds):
+            rnd, rnd_bgr, pln, strm = Pairs(), Pairs(), Pairs(), Pairs()
+            for i in range(r * args.items, (r + 1) * args.items):
+                frames = [(v["scene"], v["frame"]) for v in ds[i]]  # which frames item i reads
+                for pairs, dataset, bgr in ((rnd, ds, False), (rnd_bgr, ds, True), (pln, plain, False)):
+                    loader, decode = paired(lambda: dataset[i], frames, flip=i % 2 == 1, bgr=bgr)
+                    pairs.add(loader, decode, len(frames))
+            stream = StreamingMultiView([StreamSource.from_folder(folder)], replace(cfg, seed=r), images_per_batch=8,
+                                        batches_per_epoch=max(1, args.items * 3 // 8), rank=0, world_size=1)
+            it = iter(stream)
+            for j in itertools.count():
+                box = []
+                loader = timed(lambda: box.append(next(it, None)))
+                views = box[0]
+                if views is None:
+                    break
+                frames = [(s, f) for v in views for s, f in zip(v["scene"], v["frame"])]
+                decode = timed(decode_only(frames))
+                if j % 2:  # the other order: decode this batch's frames again, then time the next batch
+                    decode = timed(decode_only(frames))
+                strm.add(loader, decode, len(frames))
+            for name, pairs in (("random", rnd), ("random_bgr", rnd_bgr), ("plain", pln), ("stream", strm)):
+                results[name].append(pairs)
     print(f"loader_throughput: {args.scenes} scenes x {args.frames} frames at {args.width}x{args.height}, "
-          f"output 518 px ({len(cfg.resolutions)} aspect ratios), 2-4 views, augmentation on, 1 worker "
-          f"(torch and OpenCV threads 1), best of {args.rounds} interleaved rounds, "
-          f"{platform.python_implementation()} {platform.python_version()}")
-    dc = best["decode"][1]
-    print(f"  {'':36s} {'per wall s':>12s} {'per CPU s':>12s} {'ratio (CPU)':>12s}")
-    for name, label, unit in (("decode", "decode only: JPEG (RGB) + EXR", "frames"),
-                              ("raw", "decode only: JPEG (BGR) + EXR", "frames"),
-                              ("random", "random access loader", "views"),
-                              ("plain", "  the same, augmentation off", "views"),
-                              ("stream", "streaming loader (local files)", "views")):
-        w, c = best[name]
-        print(f"  {label:36s} {w:7.1f} {unit:>6s} {c:7.1f} {unit:>6s} {c / dc:11.2f}x")
-    print(f"  loader / stricter BGR baseline (CPU): random access {best['random'][1] / best['raw'][1]:.2f}x, "
-          f"streaming {best['stream'][1] / best['raw'][1]:.2f}x")
+          f"output 518 px ({len(cfg.resolutions)} aspect ratios), 2-4 views, 1 worker (torch and OpenCV "
+          f"threads 1), {args.rounds} rounds of {args.items} items, each loader item or batch timed back to "
+          f"back with decoding its own frames; {platform.python_implementation()} {platform.python_version()}")
+    print(f"  {'':40s} {'views/CPU s':>12s} {'decode/CPU s':>13s} {'ratio CPU':>10s} {'ratio wall':>11s} "
+          f"{'rounds (CPU)':>14s}")
+    for name, label in (("random", "random access loader (augmentation on)"),
+                        ("plain", "  the same, augmentation off"),
+                        ("stream", "streaming loader (local files)"),
+                        ("random_bgr", "random access vs BGR-only decoding")):
+        rounds = results[name]
+        ratios = sorted(p.ratio() for p in rounds)
+        total = Pairs()
+        for pairs in rounds:
+            total.add(tuple(pairs.loader), tuple(pairs.decode), pairs.views)
+        print(f"  {label:40s} {total.views / total.loader[1]:12.1f} {total.views / total.decode[1]:13.1f} "
+              f"{float(np.median(ratios)):9.2f}x {float(np.median([p.ratio(0) for p in rounds])):10.2f}x "
+              f"  {ratios[0]:.2f}..{ratios[-1]:.2f}")
+    print("  ratio = loader views per second / decode-only frames per second over the same frames "
+          "(median of rounds); target >= 0.8")
+
 
 if __name__ == "__main__":
     main()

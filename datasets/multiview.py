@@ -164,9 +164,15 @@ def decode_bgr(fields: dict[str, bytes], meta: dict, target: tuple[int, int] | N
         reduction = jpeg_reduction((meta["width"], meta["height"]), target, max_zoom)
     flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
             8: cv2.IMREAD_REDUCED_COLOR_8}[reduction]
-    bgr = cv2.imdecode(np.frombuffer(fields[name], np.uint8), flag)
+    # The stored pixels are the frame (K, depth and meta's size describe them): an EXIF Orientation
+    # tag is ignored here as in io.decode_image; converters turn such photos upright themselves.
+    bgr = cv2.imdecode(np.frombuffer(fields[name], np.uint8), flag | cv2.IMREAD_IGNORE_ORIENTATION)
     if bgr is None:
         raise ValueError(f"{name}: unreadable image")
+    expected = (-(-meta["height"] // reduction), -(-meta["width"] // reduction))
+    if bgr.shape[:2] != expected:
+        raise ValueError(f"{name}: decoded {bgr.shape[1]}x{bgr.shape[0]} at 1/{reduction}, meta says "
+                         f"{meta['width']}x{meta['height']}")
     return bgr, reduction
 
 

@@ -317,3 +317,27 @@ def test_random_access_skips_a_corrupt_frame_with_a_counted_warning(tmp_path, ca
     assert len(items) == 30 and ds.stats["corrupt"] >= 1
     assert all(v["scene"] != scene for item in items for v in item)  # every 6-view set needs the bad frame
     assert f"skipping scene {scene}" in caplog.text and row[0] in caplog.text
+
+
+def test_loader_ignores_exif_orientation_like_every_reader():
+    """Shard images are their stored pixels (K, depth and meta describe those); an EXIF Orientation
+    tag must not rotate them in the loader (OpenCV's IMREAD_COLOR would, by default)."""
+    import io as pyio
+
+    from PIL import Image
+
+    from datasets import io
+    from datasets.multiview import decode_bgr
+    rgb = np.zeros((30, 40, 3), np.uint8)
+    rgb[:, :20, 0] = 255  # left half red
+    exif = Image.Exif()
+    exif[0x0112] = 6  # "rotate 90 degrees clockwise to view"
+    buf = pyio.BytesIO()
+    Image.fromarray(rgb).save(buf, format="JPEG", quality=95, exif=exif)
+    fields = {"image.jpg": buf.getvalue()}
+    bgr, r = decode_bgr(fields, {"width": 40, "height": 30})
+    assert r == 1 and bgr.shape == (30, 40, 3)
+    assert bgr[:, :15, 2].mean() > 200 and bgr[:, 25:, 2].mean() < 50  # still red on the left (BGR)
+    np.testing.assert_array_equal(bgr[..., ::-1], io.decode_image(buf.getvalue()))
+    with pytest.raises(ValueError, match="meta says 30x40"):
+        decode_bgr(fields, {"width": 30, "height": 40})
