@@ -91,18 +91,16 @@ def decode_exr(src, channel: str | None = None) -> np.ndarray:
     stream = io.BytesIO(_read(src)) if not isinstance(src, (str, os.PathLike)) else str(src)
     try:
         with OpenEXR.File(stream, separate_channels=True) as f:
-            chans = f.channels()
-            if channel is None:
-                if len(chans) != 1:
-                    raise ValueError(f"EXR has channels {sorted(chans)}; name one")
-                channel = next(iter(chans))
-            if channel not in chans:
-                raise ValueError(f"EXR has no channel {channel!r} (has {sorted(chans)})")
-            return np.asarray(chans[channel].pixels, dtype=np.float32)  # already a fresh array: no copy
-    except ValueError:
-        raise
-    except Exception as exc:  # OpenEXR raises RuntimeError/OSError on corrupt data
+            chans = {name: c.pixels for name, c in f.channels().items()}
+    except Exception as exc:  # OpenEXR raises RuntimeError/OSError/ValueError on corrupt data
         raise ValueError(f"unreadable EXR: {exc}") from exc
+    if channel is None:
+        if len(chans) != 1:
+            raise ValueError(f"EXR has channels {sorted(chans)}; name one")
+        channel = next(iter(chans))
+    if channel not in chans:
+        raise ValueError(f"EXR has no channel {channel!r} (has {sorted(chans)})")
+    return np.asarray(chans[channel], dtype=np.float32)  # already a fresh array: no copy
 
 
 def decode_exr_depth(src) -> np.ndarray:
@@ -134,12 +132,13 @@ def decode_exr_rows(src, channel: str, first: int, stop: int) -> np.ndarray:
     try:
         f = OpenEXR.InputFile(stream)
         try:
-            window = f.header()["dataWindow"]
+            header = f.header()
+            window = header["dataWindow"]
             width, height = window.max.x - window.min.x + 1, window.max.y - window.min.y + 1
             if not 0 <= first < stop <= height:
                 raise ValueError(f"rows [{first}, {stop}) outside the EXR's {height} rows")
-            if channel not in f.header()["channels"]:
-                raise ValueError(f"EXR has no channel {channel!r} (has {sorted(f.header()['channels'])})")
+            if channel not in header["channels"]:
+                raise ValueError(f"EXR has no channel {channel!r} (has {sorted(header['channels'])})")
             data = f.channel(channel, _FLOAT, window.min.y + first, window.min.y + stop - 1)
         finally:
             f.close()
