@@ -21,7 +21,6 @@ CPU figure is the per-worker cost even on a machine shared with other jobs).
 from __future__ import annotations
 
 import argparse
-import itertools
 from dataclasses import replace
 import os
 import platform
@@ -38,7 +37,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from converters import driver  # noqa: E402
 from converters.blendedmvs import BlendedMVSConfig, BlendedMVSConverter  # noqa: E402
 from converters.fakes import blendedmvs as fake  # noqa: E402
-from datasets import covis, io  # noqa: E402
+from datasets import covis, io, memory  # noqa: E402
 from datasets.multiview import LoaderConfig, MultiViewDataset  # noqa: E402
 from datasets.reader import ShardDataset  # noqa: E402
 from datasets.streaming import StreamingMultiView, StreamSource  # noqa: E402
@@ -97,9 +96,13 @@ def main(argv=None) -> None:
     p.add_argument("--frames", type=int, default=24)
     p.add_argument("--items", type=int, default=30, help="multi-view items per round")
     p.add_argument("--rounds", type=int, default=5, help="rounds per mode; the median ratio counts")
+    p.add_argument("--malloc-defaults", action="store_true",
+                   help="leave glibc's malloc thresholds alone (the loader workers raise them)")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     cv2.setNumThreads(1)  # one worker = one core
+    if not args.malloc_defaults:  # what the loaders do in every DataLoader worker (datasets.memory)
+        memory.keep_freed_memory()
     with tempfile.TemporaryDirectory() as root:
         folder = build(root, args.width, args.height, args.scenes, args.frames)
         cfg = LoaderConfig(split=None, num_views=(2, 4), seed=0)
@@ -136,23 +139,23 @@ def main(argv=None) -> None:
                     pairs.add(loader, decode, len(frames))
             stream = StreamingMultiView([StreamSource.from_folder(folder)], replace(cfg, seed=r), images_per_batch=8,
                                         batches_per_epoch=max(1, args.items * 3 // 8), rank=0, world_size=1)
+            # The stream is deterministic: a first, untimed pass says which frames each batch holds,
+            # so odd batches can have their frames decoded before the batch is drawn.
+            batch_frames = [[(s, f) for v in views for s, f in zip(v["scene"], v["frame"])] for views in stream]
             it = iter(stream)
-            for j in itertools.count():
-                box = []
-                loader = timed(lambda: box.append(next(it, None)))
-                views = box[0]
-                if views is None:
-                    break
-                frames = [(s, f) for v in views for s, f in zip(v["scene"], v["frame"])]
-                decode = timed(decode_only(frames))
-                if j % 2:  # the other order: decode this batch's frames again, then time the next batch
+            for j, frames in enumerate(batch_frames):
+                if j % 2:
+                    decode = timed(decode_only(frames))
+                    loader = timed(lambda: next(it))
+                else:
+                    loader = timed(lambda: next(it))
                     decode = timed(decode_only(frames))
                 strm.add(loader, decode, len(frames))
             for name, pairs in (("random", rnd), ("random_bgr", rnd_bgr), ("plain", pln), ("stream", strm)):
                 results[name].append(pairs)
     print(f"loader_throughput: {args.scenes} scenes x {args.frames} frames at {args.width}x{args.height}, "
           f"output 518 px ({len(cfg.resolutions)} aspect ratios), 2-4 views, 1 worker (torch and OpenCV "
-          f"threads 1), {args.rounds} rounds of {args.items} items, each loader item or batch timed back to "
+          f"threads 1), malloc {'glibc defaults' if args.malloc_defaults else 'keep_freed_memory'}, {args.rounds} rounds of {args.items} items, each loader item or batch timed back to "
           f"back with decoding its own frames; {platform.python_implementation()} {platform.python_version()}")
     print(f"  {'':40s} {'views/CPU s':>12s} {'decode/CPU s':>13s} {'ratio CPU':>10s} {'ratio wall':>11s} "
           f"{'rounds (CPU)':>14s}")

@@ -33,6 +33,7 @@ from datasets import mixture
 from datasets.manifest import part_files
 from datasets.multiview import DynamicBatchSampler, LoaderConfig, MultiViewDataset
 from datasets.reader import ShardDataset
+from datasets import memory
 from datasets.views import collate_views
 from training import checkpoint
 from training.config import DEFAULT_CONFIG, Config, TrainConfig, apply_overrides, get_config
@@ -206,6 +207,8 @@ def build_loader(cfg: Config, env: Distributed, parts: list[tuple[str, int]]):
     if steps_per_epoch == 0:
         raise ValueError(f"{len(dataset)} samples give no batch of {t.scenes_per_batch} per rank "
                          f"with {env.world} ranks; lower train.scenes_per_batch")
+    if t.workers == 0:  # loading in this process: keep freed batch memory for the next batch (workers do it themselves)
+        memory.keep_freed_memory()
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, collate_fn=collate_views,
                                          num_workers=t.workers, pin_memory=env.device.type == "cuda")
 
