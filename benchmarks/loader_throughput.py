@@ -1,21 +1,23 @@
 """Multi-view loader throughput: views per second per worker at 518 px, against decoding alone.
 
-    python benchmarks/loader_throughput.py [--width 768 --height 576 --scenes 2 --frames 24 --items 30]
+    python benchmarks/loader_throughput.py [--width 768 --height 576 --scenes 2 --frames 24 --rounds 5]
 
 Builds a fake BlendedMVS tree at native BlendedMVS size, converts it, writes a banded covisibility
-matrix, then times in one process (one worker):
+matrix, then times in one process (one worker, one thread):
 
-- ``decode only``: read each sampled frame's members through the manifest and decode its JPEG
-  (``io.decode_image``, RGB) and EXR (``io.decode_exr_depth``), nothing else; a stricter variant
-  decodes the JPEG to OpenCV's native BGR (no RGB copy), as the loader does;
-- ``random access``: ``MultiViewDataset`` items (walk, read, decode JPEG + EXR + valid PNG,
-  resize+crop to a 518 px resolution, photometric augmentation, normalisation to tensors) over
-  the same frames;
-- ``streaming``: ``StreamingMultiView`` over the same shards read as local files.
+- ``decode only`` (the baseline): read each frame's members through the manifest and decode its
+  JPEG (``io.decode_image``, RGB; a stricter row decodes to OpenCV's native BGR) and its EXR
+  (``io.decode_exr_depth``), nothing else;
+- ``random access``: ``MultiViewDataset`` items (walk, read, decode, crop+resize to a 518 px
+  resolution, photometric augmentation, normalisation into the view tensors), one per output
+  resolution per round; and the same with augmentation off;
+- ``streaming``: ``StreamingMultiView`` batches over the same shards read as local files.
 
-The ratio loader / decode-only is the loader's overhead; the target is at least 0.8. Timings are
-the best of interleaved rounds, per wall second and per CPU second of this one-thread process (the
-CPU figure is the per-worker cost even on a machine shared with other jobs).
+The machine is shared and drifts, so each loader item (or streamed batch) is timed back to back
+with the baseline over exactly its frames, in alternating order; a round's ratio is the baseline's
+time over the loader's for the same frames (= loader views per second / decoded frames per second),
+and the median over rounds is reported. Target: at least 0.8. Loader workers raise glibc's malloc
+thresholds (``datasets.memory``), so this process does too unless ``--malloc-defaults``.
 """
 
 from __future__ import annotations
@@ -94,7 +96,8 @@ def main(argv=None) -> None:
     p.add_argument("--height", type=int, default=576)
     p.add_argument("--scenes", type=int, default=2)
     p.add_argument("--frames", type=int, default=24)
-    p.add_argument("--items", type=int, default=30, help="multi-view items per round")
+    p.add_argument("--items", type=int, default=43, help="multi-view items per round (43: each resolution once)")
+    p.add_argument("--stream-batches", type=int, default=43, help="streamed batches of 8 images per round")
     p.add_argument("--rounds", type=int, default=5, help="rounds per mode; the median ratio counts")
     p.add_argument("--malloc-defaults", action="store_true",
                    help="leave glibc's malloc thresholds alone (the loader workers raise them)")
@@ -130,15 +133,21 @@ def main(argv=None) -> None:
             return t, timed(decode_only(frames, bgr))
 
         results = {name: [] for name in ("random", "random_bgr", "plain", "stream")}
+        n_res = len(cfg.resolutions)
         for r in range(args.rounds):
             rnd, rnd_bgr, pln, strm = Pairs(), Pairs(), Pairs(), Pairs()
-            for i in range(r * args.items, (r + 1) * args.items):
-                frames = [(v["scene"], v["frame"]) for v in ds[i]]  # which frames item i reads
+            # Loader cost grows with the output's pixels, decoding's does not: every round visits each
+            # output resolution equally often (the sampler's (index, resolution, views, epoch) form),
+            # so rounds agree and stand for the uniform draw over resolutions that training makes.
+            for j in range(args.items):
+                i = r * args.items + j
+                index = (i, (r + j * 7) % n_res, 2 + j % 3, 0)
+                frames = [(v["scene"], v["frame"]) for v in ds[index]]  # which frames item i reads
                 for pairs, dataset, bgr in ((rnd, ds, False), (rnd_bgr, ds, True), (pln, plain, False)):
-                    loader, decode = paired(lambda: dataset[i], frames, flip=i % 2 == 1, bgr=bgr)
+                    loader, decode = paired(lambda: dataset[index], frames, flip=j % 2 == 1, bgr=bgr)
                     pairs.add(loader, decode, len(frames))
             stream = StreamingMultiView([StreamSource.from_folder(folder)], replace(cfg, seed=r), images_per_batch=8,
-                                        batches_per_epoch=max(1, args.items * 3 // 8), rank=0, world_size=1)
+                                        batches_per_epoch=args.stream_batches, rank=0, world_size=1)
             # The stream is deterministic: a first, untimed pass says which frames each batch holds,
             # so odd batches can have their frames decoded before the batch is drawn.
             batch_frames = [[(s, f) for v in views for s, f in zip(v["scene"], v["frame"])] for views in stream]
