@@ -198,8 +198,11 @@ def _batch_tensor(shape: tuple[int, ...], dtype, shared: bool) -> torch.Tensor:
     like = torch.from_numpy(np.empty(0, dtype))
     if not shared:
         return torch.empty(shape, dtype=like.dtype)
-    storage = like._typed_storage()._new_shared(int(np.prod(shape)), device=like.device)
-    return like.new(storage).resize_(shape)
+    try:
+        storage = like._typed_storage()._new_shared(int(np.prod(shape)), device=like.device)
+        return like.new(storage).resize_(shape)
+    except AttributeError:  # a torch without these internals: one extra pass, same result
+        return torch.empty(shape, dtype=like.dtype).share_memory_()
 
 
 class CollatedViews(list):
