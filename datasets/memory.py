@@ -7,7 +7,7 @@ fault in and are zeroed again: measured at about 0.7 page faults per KiB of outp
 loader's time per view. Raising both thresholds keeps that memory in the process for reuse.
 
 ``keep_freed_memory()`` is called by the loaders in DataLoader worker processes (once per
-process); a training script that loads in the main process may call it itself. It is a no-op
+process, ``datasets.worker``); a training script that loads in the main process may call it itself. It is a no-op
 where the C library is not glibc.
 """
 

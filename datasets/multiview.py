@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 import torch
 
-from . import covis, memory, walk
+from . import covis, walk, worker
 from .augment import Photometric
 from . import format as fmt
 from . import io
@@ -294,8 +294,7 @@ class MultiViewDataset(torch.utils.data.Dataset):
 
     def _item(self, index, out: list[dict] | None = None) -> list[dict]:
         cfg = self.config
-        if torch.utils.data.get_worker_info() is not None:
-            memory.keep_freed_memory()  # once per worker process: reuse freed batch memory (datasets.memory)
+        worker.setup_if_worker()  # one OpenCV thread, freed memory kept (datasets.worker)
         if np.isscalar(index):
             index, epoch = int(index), self.epoch
             rng = np.random.default_rng([cfg.seed, epoch, index])

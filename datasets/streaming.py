@@ -52,7 +52,8 @@ import torch
 
 from . import format as fmt
 from . import manifest as mf
-from . import memory, tarfiles, walk, wds
+from . import tarfiles, walk, wds
+from . import worker as worker_process
 from .multiview import LoaderConfig, SceneSource, build_views
 from .reader import split_fields
 from .views import ViewBatch
@@ -210,8 +211,7 @@ class StreamingMultiView(torch.utils.data.IterableDataset):
     def __iter__(self):
         info = torch.utils.data.get_worker_info()
         worker, n_workers = (info.id, info.num_workers) if info is not None else (0, 1)
-        if info is not None:
-            memory.keep_freed_memory()  # this worker process reuses freed batch memory (datasets.memory)
+        worker_process.setup_if_worker()  # one OpenCV thread, freed memory kept (datasets.worker)
         epoch, start_step = self._epoch.value, self._start_step.value
         # The DataLoader takes batches from workers 0, 1, ... in turn; global batch g belongs to
         # (virtual) worker g % n_workers. Rotating the ids makes real worker 0 the owner of batch

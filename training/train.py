@@ -23,6 +23,7 @@ import time
 if __package__ in (None, ""):  # run as a script (torchrun training/train.py): make the repo importable
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+import cv2
 import torch
 import torch.distributed as dist
 from tqdm import tqdm
@@ -209,6 +210,8 @@ def build_loader(cfg: Config, env: Distributed, parts: list[tuple[str, int]]):
                          f"with {env.world} ranks; lower train.scenes_per_batch")
     if t.workers == 0:  # loading in this process: keep freed batch memory for the next batch (workers do it themselves)
         memory.keep_freed_memory()
+    else:  # the workers are the parallelism; set before they fork (setting it inside a forked worker can deadlock)
+        cv2.setNumThreads(1)
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, collate_fn=collate_views,
                                          num_workers=t.workers, pin_memory=env.device.type == "cuda")
 
