@@ -9,9 +9,9 @@
 Shards are opened through ``datasets.wds`` (webdataset's ``gopen``: local paths, HTTP(S) through
 curl, ``pipe:`` commands) and read by ``tarfiles.iter_samples``, one read per header and per member;
 only our own decoders run on the bytes (no webdataset ``.decode()`` stage, so no pickle) and
-unknown members are ignored. The manifest and covisibility of a
-source are read from a small local ``folder`` (copy ``index.json`` and ``covisibility/`` next to the
-job); without covisibility a scene uses temporal neighbours, as in the random-access loader.
+unknown members are ignored. The manifest and covisibility of a source are read from a small local
+``folder`` (copy ``index.json`` and ``covisibility/`` next to the job); without covisibility a
+scene uses temporal neighbours, as in the random-access loader.
 
 **Which shards a worker reads.** Per epoch the shard list of each source is shuffled by
 (seed, epoch) -- the same order on every rank -- then split: rank r takes every world-th shard from
@@ -29,8 +29,9 @@ frames, before moving on. A scene longer than the buffer is visited as several w
 **Batches.** Each batch draws one resolution and one view count k, holds
 ``max(1, images_per_batch // k)`` view sets, each from the source drawn by weight, decoded
 straight into one ``datasets.views.ViewBatch`` (the ``collate_views`` layout, without the copy
-that stacking costs). Batch j of a worker uses a generator seeded by (seed, epoch, rank, worker, j), so the same seed, epoch, rank and worker count give the same
-batches; global batch g comes from worker g mod n_workers (the DataLoader's round-robin).
+that stacking costs). Batch j of a worker uses a generator seeded by (seed, epoch, rank, worker,
+j), so the same seed, epoch, rank and worker count give the same batches; global batch g comes
+from worker g mod n_workers (the DataLoader's round-robin).
 ``set_epoch(epoch, start_step)`` resumes at a step: batches before it are skipped without decoding
 (the streams are still read to reach the same position).
 

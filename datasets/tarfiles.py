@@ -159,6 +159,8 @@ def iter_members(stream):
                 pending.update(_pax_records(data))
             elif kind == b"L":
                 pending["path"] = data.split(b"\0", 1)[0].decode("utf-8", "surrogateescape")
+            elif kind != b"g":  # a skipped directory or link uses up the records meant for it
+                pending = {}
             continue
         if "size" in pending:
             size = int(pending["size"])

@@ -163,9 +163,12 @@ def _tar(members, fmt_):
             info = tarfile.TarInfo(name)
             info.size = len(data)
             tf.addfile(info, pyio.BytesIO(data))
-        d = tarfile.TarInfo("some/dir")
+        d = tarfile.TarInfo("some/" + "d" * 120 + "/sub")  # long: pax/GNU records (ustar: prefix) for a non-file
         d.type = tarfile.DIRTYPE
         tf.addfile(d)
+        info = tarfile.TarInfo("after.txt")  # must not inherit the directory's long name
+        info.size = 3
+        tf.addfile(info, pyio.BytesIO(b"end"))
     return buf.getvalue()
 
 
@@ -181,9 +184,9 @@ def test_stream_tar_reader_agrees_with_tarfile(fmt_):
                (f"{long}.valid.png", bytes(range(256)) * 5), ("s3.json", b"1" * 512), ("é.txt", "ü".encode())]
     fmt_ = {"pax": tarfile.PAX_FORMAT, "gnu": tarfile.GNU_FORMAT, "ustar": tarfile.USTAR_FORMAT}[fmt_]
     data = _tar(members, fmt_)
-    assert list(tarfiles.iter_members(pyio.BytesIO(data))) == members
+    assert list(tarfiles.iter_members(pyio.BytesIO(data))) == members + [("after.txt", b"end")]
     samples = list(tarfiles.iter_samples(pyio.BytesIO(data)))
-    assert [k for k, _ in samples] == ["a/s1", long, "s3", "é"]
+    assert [k for k, _ in samples] == ["a/s1", long, "s3", "é", "after"]
     assert samples[1][1] == dict(members[2:4])
     # what our shard writer emits reads back the same
     ours = tarfiles.sample_bytes("x" * 150, [("meta.json", b"{}"), ("depth.exr", b"\0" * 700)]) + tarfiles.END_OF_ARCHIVE
