@@ -294,7 +294,7 @@ class MultiViewDataset(torch.utils.data.Dataset):
 
     def _item(self, index, out: list[dict] | None = None) -> list[dict]:
         cfg = self.config
-        worker.setup_if_worker()  # one OpenCV thread, freed memory kept (datasets.worker)
+        worker.setup_if_worker()  # once per DataLoader worker: freed memory kept (datasets.worker)
         if np.isscalar(index):
             index, epoch = int(index), self.epoch
             rng = np.random.default_rng([cfg.seed, epoch, index])

@@ -212,7 +212,7 @@ class StreamingMultiView(torch.utils.data.IterableDataset):
     def __iter__(self):
         info = torch.utils.data.get_worker_info()
         worker, n_workers = (info.id, info.num_workers) if info is not None else (0, 1)
-        worker_process.setup_if_worker()  # one OpenCV thread, freed memory kept (datasets.worker)
+        worker_process.setup_if_worker()  # once per DataLoader worker: freed memory kept (datasets.worker)
         epoch, start_step = self._epoch.value, self._start_step.value
         # The DataLoader takes batches from workers 0, 1, ... in turn; global batch g belongs to
         # (virtual) worker g % n_workers. Rotating the ids makes real worker 0 the owner of batch
