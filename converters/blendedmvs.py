@@ -26,7 +26,7 @@ from datasets import io
 from datasets.format import Frame, SceneRef
 from datasets.geometry import invert_rigid
 
-from . import driver
+from . import driver, splits
 from .base import ConversionError, Converter, ConverterConfig
 
 
@@ -71,7 +71,7 @@ class BlendedMVSConverter(Converter):
     config_class = BlendedMVSConfig
 
     def list_scenes(self) -> list[SceneRef]:
-        excluded = {s.strip() for s in self.config.exclude_scenes.split(",") if s.strip()}
+        excluded = splits.name_set(self.config.exclude_scenes)
         scenes = []
         for pid in sorted(os.listdir(self.root)):
             if pid in excluded or not os.path.isdir(self.path(pid, "cams")):

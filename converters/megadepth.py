@@ -40,7 +40,7 @@ from datasets import io
 from datasets.format import Frame, SceneRef
 from datasets.geometry import invert_rigid, scale_intrinsics
 
-from . import camera, colmap, driver
+from . import camera, colmap, driver, splits
 from .base import ConversionError, Converter, ConverterConfig
 
 DENSE = re.compile(r"^dense(\d+)$")
@@ -89,7 +89,7 @@ class MegaDepthConverter(Converter):
     config_class = MegaDepthConfig
 
     def list_scenes(self) -> list[SceneRef]:
-        val = {s.strip() for s in self.config.val_scenes.split(",") if s.strip()}
+        val = splits.name_set(self.config.val_scenes)
         scenes = []
         for scene in sorted(os.listdir(self.root)):
             if not os.path.isdir(self.path(scene)):

@@ -12,3 +12,8 @@ def hashed_split(scene_name: str, val_percent: int = 5) -> str:
     """``"val"`` for about ``val_percent`` % of scene names (by SHA-1 of the name), else ``"train"``."""
     bucket = int(hashlib.sha1(scene_name.encode("utf-8")).hexdigest()[:8], 16) % 100
     return "val" if bucket < val_percent else "train"
+
+
+def name_set(text: str) -> set[str]:
+    """The names in a comma-separated config field (``"a, b,,c"`` -> {"a", "b", "c"})."""
+    return {s.strip() for s in text.split(",") if s.strip()}

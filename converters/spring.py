@@ -38,7 +38,7 @@ import numpy as np
 from datasets.format import Frame, SceneRef
 from datasets.geometry import invert_rigid
 
-from . import driver
+from . import driver, splits
 from .base import ConversionError, Converter, ConverterConfig
 
 BASELINE_M = 0.065
@@ -99,7 +99,7 @@ class SpringConverter(Converter):
         train_dir = self.path("train")
         if not os.path.isdir(train_dir):
             return []
-        val = {s.strip() for s in self.config.val_sequences.split(",") if s.strip()}
+        val = splits.name_set(self.config.val_sequences)
         return [SceneRef(seq, "val" if seq in val else "train")
                 for seq in sorted(os.listdir(train_dir))
                 if seq.isdigit() and os.path.isdir(os.path.join(train_dir, seq))]

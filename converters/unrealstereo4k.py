@@ -32,7 +32,7 @@ import numpy as np
 from datasets.format import Frame, SceneRef
 from datasets.geometry import rotation_error
 
-from . import driver
+from . import driver, splits
 from .base import ConversionError, Converter, ConverterConfig
 
 WORLD_FLIP_Y = np.diag([1.0, -1.0, 1.0, 1.0])
@@ -83,7 +83,7 @@ class UnrealStereo4KConverter(Converter):
     config_class = UnrealStereo4KConfig
 
     def list_scenes(self) -> list[SceneRef]:
-        val = {s.strip() for s in self.config.val_scenes.split(",") if s.strip()}
+        val = splits.name_set(self.config.val_scenes)
         return [SceneRef(s, "val" if s in val else "train") for s in sorted(os.listdir(self.root))
                 if os.path.isdir(self.path(s, "Image0"))]
 

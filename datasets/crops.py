@@ -114,6 +114,11 @@ def apply_image(image: np.ndarray, plan: CropPlan, reduction: int = 1) -> np.nda
     return cv2.warpAffine(src, M, (tw, th), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
+def _nearest(start: np.ndarray, size: int, resized: int) -> np.ndarray:
+    """Source index under the centre of each output index ``start``: ``floor((i + 0.5) * size / resized)``."""
+    return np.minimum(((start + 0.5) * size / resized).astype(np.int64), size - 1)
+
+
 def nearest_indices(plan: CropPlan) -> tuple[np.ndarray, np.ndarray]:
     """(rows, cols): the source row of each output row and the source column of each output column.
 
@@ -122,16 +127,27 @@ def nearest_indices(plan: CropPlan) -> tuple[np.ndarray, np.ndarray]:
     """
     (w, h), (rw, rh) = plan.src, plan.resized
     (left, top), (tw, th) = plan.offset, plan.target
-    rows = np.minimum(((np.arange(top, top + th) + 0.5) * h / rh).astype(np.int64), h - 1)
-    cols = np.minimum(((np.arange(left, left + tw) + 0.5) * w / rw).astype(np.int64), w - 1)
-    return rows, cols
+    return _nearest(np.arange(top, top + th), h, rh), _nearest(np.arange(left, left + tw), w, rw)
 
 
-def apply_nearest(array: np.ndarray, plan: CropPlan) -> np.ndarray:
+def nearest_row_span(plan: CropPlan) -> tuple[int, int]:
+    """[first, stop): the source rows ``apply_nearest`` reads, e.g. to decode only those."""
+    h, rh, top, th = plan.src[1], plan.resized[1], plan.offset[1], plan.target[1]
+    first, last = _nearest(np.array([top, top + th - 1]), h, rh)
+    return int(first), int(last) + 1
+
+
+def apply_nearest(array: np.ndarray, plan: CropPlan, *, first_row: int = 0,
+                  out: np.ndarray | None = None) -> np.ndarray:
     """(H, W) depth or mask -> (H_t, W_t), nearest neighbour: no value is ever interpolated.
 
     Equal to ``datasets.resize.nearest_resize`` to ``resized`` followed by the crop (each output
-    pixel takes the source pixel under its centre), computed for the kept pixels only.
+    pixel takes the source pixel under its centre), computed for the kept pixels only. ``array``
+    may hold only the source rows from ``first_row`` on (at least ``nearest_row_span``); ``out``:
+    an (H_t, W_t) array of its dtype to write into.
     """
     rows, cols = nearest_indices(plan)
-    return array[rows].take(cols, axis=1)
+    if array.shape[1] != plan.src[0] or first_row > rows[0] or first_row + array.shape[0] <= rows[-1]:
+        raise ValueError(f"array {array.shape} from row {first_row} does not cover the source rows "
+                         f"[{rows[0]}, {rows[-1]}] and {plan.src[0]} columns of the crop")
+    return np.take(np.take(array, rows - first_row, axis=0), cols, axis=1, out=out, mode="clip")

@@ -22,7 +22,6 @@ never duplicates.
 
 from __future__ import annotations
 
-import json
 import logging
 from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
@@ -35,8 +34,8 @@ from . import covis, walk, worker
 from .augment import Photometric
 from . import format as fmt
 from . import io
-from .crops import apply_image, aspect_resolutions, jpeg_reduction, nearest_indices, plan_crop
-from .reader import ShardDataset
+from .crops import apply_image, apply_nearest, aspect_resolutions, jpeg_reduction, nearest_row_span, plan_crop
+from .reader import ShardDataset, read_meta
 from .views import CollatedViews, ViewBatch, make_view, view_slots
 
 log = logging.getLogger(__name__)
@@ -135,16 +134,6 @@ class SceneSource:
         return None if idx is None else [names[i] for i in idx]
 
 
-def read_meta(fields: dict[str, bytes]) -> dict:
-    """The sample's ``meta.json``; raises ValueError naming what is wrong."""
-    if fmt.META_FIELD not in fields:
-        raise ValueError(f"sample has no {fmt.META_FIELD}")
-    try:
-        return json.loads(fields[fmt.META_FIELD])
-    except ValueError as exc:
-        raise ValueError(f"{fmt.META_FIELD}: invalid JSON ({exc})") from exc
-
-
 def decode_bgr(fields: dict[str, bytes], meta: dict, target: tuple[int, int] | None = None,
                max_zoom: float = 0.0) -> tuple[np.ndarray, int]:
     """The sample's image as (H, W, 3) uint8 **BGR**, and its decode reduction (1, 2, 4 or 8).
@@ -183,21 +172,22 @@ def _field(fields: dict[str, bytes], meta: dict, name: str) -> bytes:
 
 
 def build_views(samples: list[dict[str, bytes]], target: tuple[int, int], rng: np.random.Generator,
-                config: LoaderConfig, out: list[dict] | None = None) -> list[dict]:
+                config: LoaderConfig, out: list[dict] | None = None, metas: list[dict] | None = None) -> list[dict]:
     """Decode, crop, resize and augment raw samples ({field: bytes}) into view dicts of size ``target`` (W, H).
 
     Each frame's crop is planned before anything is decoded, so only what the view keeps is
     decoded: the JPEG at the largest DCT reduction that still covers the view, and of the depth EXR
     only the chunks holding the rows the nearest-neighbour crop samples. ``valid.png`` is never
     read (the format guarantees valid == depth > 0; the validator checks it), nor any mask other
-    than ``nonambiguous``. ``out``: per-view tensor slots to write into (``ViewBatch.slots()``).
+    than ``nonambiguous``. ``out``: per-view arrays to write into (``ViewBatch.slots()``); ``metas``:
+    the samples' ``meta.json`` already parsed (streaming parses it to group frames by scene).
     Raises ValueError naming the field when a sample cannot be decoded.
     """
     # Photometric draws come from their own stream, so switching augmentation off keeps the same crops.
     photo_rng = np.random.default_rng(rng.integers(2**63))
     views = []
     for v, fields in enumerate(samples):
-        m = read_meta(fields)
+        m = read_meta(fields) if metas is None else metas[v]
         try:
             w, h = m["width"], m["height"]  # the plan is in full-size pixels, like K and depth
             K, world_from_cam = np.asarray(m["K"], np.float64), m["world_from_cam"]
@@ -210,23 +200,19 @@ def build_views(samples: list[dict[str, bytes]], target: tuple[int, int], rng: n
             image = config.augment(image, photo_rng, bgr=True)
         slots = view_slots(target[1], target[0]) if out is None else out[v]
         depth = nonamb = None
-        if m.get("has_depth") or NONAMBIGUOUS_MASK in m.get("masks", ()):
-            rows, cols = nearest_indices(plan)
         if m.get("has_depth"):
+            first, stop = nearest_row_span(plan)
             try:
-                part = io.decode_exr_rows(_field(fields, m, fmt.DEPTH_FIELD), io.EXR_DEPTH_CHANNEL,
-                                          int(rows[0]), int(rows[-1]) + 1)
+                part = io.decode_exr_rows(_field(fields, m, fmt.DEPTH_FIELD), io.EXR_DEPTH_CHANNEL, first, stop)
+                # Gathered straight into the view's array; valid = depth > 0 is derived in make_view.
+                depth = apply_nearest(part, plan, first_row=first, out=slots["depth_z"])
             except ValueError as exc:
                 raise ValueError(f"{fmt.DEPTH_FIELD}: {exc}") from exc
-            if part.shape[1] != w:
-                raise ValueError(f"{fmt.DEPTH_FIELD}: {part.shape[1]} columns, meta says width {w}")
-            # Gathered straight into the view's tensor; valid = depth > 0 is derived in make_view.
-            depth = np.take(np.take(part, rows - rows[0], axis=0), cols, axis=1, out=slots["depth_z"], mode="clip")
         if NONAMBIGUOUS_MASK in m.get("masks", ()):
             name = fmt.mask_field(NONAMBIGUOUS_MASK)
             try:
-                nonamb = io.decode_mask_png(_field(fields, m, name))[rows].take(cols, axis=1)
-            except (ValueError, IndexError) as exc:
+                nonamb = apply_nearest(io.decode_mask_png(_field(fields, m, name)), plan)
+            except ValueError as exc:
                 raise ValueError(f"{name}: {exc}") from exc
         views.append(make_view(image=image, bgr=True, depth_z=depth, valid=None, non_ambiguous=nonamb,
                                K=plan.intrinsics(K), world_from_cam=world_from_cam,

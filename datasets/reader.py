@@ -73,18 +73,19 @@ def split_fields(members: dict[str, bytes], key: str | None = None) -> dict[str,
     return out
 
 
-def decode_fields(fields: dict[str, bytes], *, decode_image: bool = True, decode_valid: bool = True) -> FrameData:
-    """Decode the fields of one sample; raises ValueError naming the field that is wrong.
-
-    ``decode_valid=False`` skips ``valid.png`` and derives the mask as ``depth > 0``, which the
-    format guarantees is the same (the validator checks it): a hot loop saves a PNG decode.
-    """
+def read_meta(fields: dict[str, bytes]) -> dict:
+    """The sample's ``meta.json``; raises ValueError naming what is wrong."""
     if fmt.META_FIELD not in fields:
         raise ValueError(f"sample has no {fmt.META_FIELD}")
     try:
-        meta = json.loads(fields[fmt.META_FIELD])
+        return json.loads(fields[fmt.META_FIELD])
     except ValueError as exc:
         raise ValueError(f"{fmt.META_FIELD}: invalid JSON ({exc})") from exc
+
+
+def decode_fields(fields: dict[str, bytes], *, decode_image: bool = True) -> FrameData:
+    """Decode the fields of one sample; raises ValueError naming the field that is wrong."""
+    meta = read_meta(fields)
     image = None
     if decode_image:
         image_field = f"image.{meta.get('image_format', 'jpg')}"
@@ -103,13 +104,10 @@ def decode_fields(fields: dict[str, bytes], *, decode_image: bool = True, decode
             depth = io.decode_exr_depth(fields[fmt.DEPTH_FIELD])
         except ValueError as exc:
             raise ValueError(f"{fmt.DEPTH_FIELD}: {exc}") from exc
-        if not decode_valid:
-            valid = depth > 0
-        else:
-            try:
-                valid = io.decode_mask_png(fields[fmt.VALID_FIELD])
-            except ValueError as exc:
-                raise ValueError(f"{fmt.VALID_FIELD}: {exc}") from exc
+        try:
+            valid = io.decode_mask_png(fields[fmt.VALID_FIELD])
+        except ValueError as exc:
+            raise ValueError(f"{fmt.VALID_FIELD}: {exc}") from exc
     masks = {}
     for name in meta.get("masks", []):
         f = fmt.mask_field(name)

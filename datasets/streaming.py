@@ -41,7 +41,6 @@ with a logged warning; ``stats`` counts them per worker.
 
 from __future__ import annotations
 
-import json
 import logging
 import multiprocessing
 import os
@@ -56,7 +55,7 @@ from . import manifest as mf
 from . import tarfiles, walk, wds
 from . import worker as worker_process
 from .multiview import LoaderConfig, SceneSource, build_views
-from .reader import split_fields
+from .reader import read_meta, split_fields
 from .views import ViewBatch
 
 log = logging.getLogger(__name__)
@@ -90,7 +89,7 @@ def distributed_rank() -> tuple[int, int]:
 
 
 class _Chunk:
-    """Buffered raw frames of one scene: [(frame name, fields)], in stream order."""
+    """Buffered raw frames of one scene: [(frame name, fields, parsed meta)], in stream order."""
 
     def __init__(self, scene: str, frames: list[tuple[str, dict]], shard_number: int = 0):
         self.scene, self.frames, self.visits = scene, frames, 0
@@ -175,7 +174,7 @@ class StreamingMultiView(torch.utils.data.IterableDataset):
         for shard_number, url in enumerate(urls, 1):
             for key, fields in self._samples(url):
                 try:
-                    meta = json.loads(fields[fmt.META_FIELD])
+                    meta = read_meta(fields)
                     name, this_scene, split = meta["frame"], meta["scene"], meta.get("split")
                 except (KeyError, ValueError) as exc:
                     self._skip(ValueError(f"{key} @ {url}: bad {fmt.META_FIELD} ({exc})"))
@@ -186,14 +185,14 @@ class StreamingMultiView(torch.utils.data.IterableDataset):
                     yield _Chunk(scene, frames, shard_number)
                     frames = []
                 scene = this_scene
-                frames.append((name, fields))
+                frames.append((name, fields, meta))  # meta parsed once, reused by build_views
             if frames:  # after the shuffle the next shard is usually another scene's: end the visit
                 yield _Chunk(scene, frames, shard_number)
                 scene, frames = None, []
 
     # -- view sets ----------------------------------------------------------------------------
     def _choose(self, scene_source: SceneSource | None, chunk: _Chunk, k: int, rng) -> list[int] | None:
-        names = [n for n, _ in chunk.frames]
+        names = [n for n, _, _ in chunk.frames]
         scored = scene_source.scores(chunk.scene) if scene_source is not None else None
         if scored is None:
             if scene_source is None and not self.stats["fallback_logged"]:
@@ -278,7 +277,8 @@ class StreamingMultiView(torch.utils.data.IterableDataset):
                     continue
                 _, chunk, idx = picked
                 try:  # decoded straight into the batch's tensors: no collation copy
-                    views = build_views([chunk.frames[i][1] for i in idx], res, batch_rng, cfg, out=batch.slots())
+                    views = build_views([chunk.frames[i][1] for i in idx], res, batch_rng, cfg, out=batch.slots(),
+                                        metas=[chunk.frames[i][2] for i in idx])
                 except ValueError as exc:
                     self._skip(ValueError(f"{chunk.scene}: {exc}"))
                     continue

@@ -189,14 +189,22 @@ def test_intrinsics_fit_the_pixels_to_a_tenth_of_a_pixel(tmp_path):
 
 
 def test_nearest_crop_equals_resize_then_crop():
-    from datasets.crops import apply_nearest
+    from datasets.crops import apply_nearest, nearest_row_span
     from datasets.resize import nearest_resize
     rng = np.random.default_rng(1)
     a = rng.random((48, 64))
     for tgt in [(56, 42), (28, 56), (14, 14)]:
         p = plan_crop((64, 48), tgt, rng, max_zoom=0.3, jitter=True)
         (left, top), (tw, th) = p.offset, p.target
-        np.testing.assert_array_equal(apply_nearest(a, p), nearest_resize(a, *p.resized)[top:top + th, left:left + tw])
+        expected = nearest_resize(a, *p.resized)[top:top + th, left:left + tw]
+        np.testing.assert_array_equal(apply_nearest(a, p), expected)
+        # from only the rows it reads (a partial decode), written into a given array
+        first, stop = nearest_row_span(p)
+        out = np.empty((th, tw))
+        assert apply_nearest(a[first:stop], p, first_row=first, out=out) is out
+        np.testing.assert_array_equal(out, expected)
+        with pytest.raises(ValueError, match="does not cover"):
+            apply_nearest(a[first:stop - 1], p, first_row=first)
 
 
 def test_augmentation_never_touches_geometry(data):
@@ -229,8 +237,8 @@ def test_score_cache_is_bounded_and_does_not_change_samples(tmp_path):
 def test_reduced_jpeg_decoding_keeps_the_camera_exact(tmp_path, width, expected_reduction):
     """Large JPEGs for small views are decoded at 1/2..1/8 scale; the output K still fits the pixels
     better than any principal point shifted by 0.1..0.5 px, and the view still looks like the scene."""
-    from datasets.multiview import decode_bgr, read_meta
-    from datasets.reader import ShardDataset
+    from datasets.multiview import decode_bgr
+    from datasets.reader import ShardDataset, read_meta
 
     folder, truth = make_dataset(str(tmp_path), n_scenes=1, n_frames=3, width=width, height=width * 3 // 4,
                                  covisibility="none")
