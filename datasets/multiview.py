@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 import torch
 
-from . import covis, walk, worker
+from . import covis, memory, walk
 from .augment import Photometric
 from . import format as fmt
 from . import io
@@ -280,7 +280,7 @@ class MultiViewDataset(torch.utils.data.Dataset):
 
     def _item(self, index, out: list[dict] | None = None) -> list[dict]:
         cfg = self.config
-        worker.setup_if_worker()  # once per DataLoader worker: freed memory kept (datasets.worker)
+        memory.keep_freed_memory_in_worker()  # freed batch memory reused (datasets.memory)
         if np.isscalar(index):
             index, epoch = int(index), self.epoch
             rng = np.random.default_rng([cfg.seed, epoch, index])
