@@ -31,6 +31,13 @@ def folder(out):
     return os.path.join(out, "blendedmvs")
 
 
+def assert_same_as_fresh(root, out, tmp_path):
+    """The shards in ``out`` are byte for byte those of one uninterrupted run over ``root``."""
+    fresh = str(tmp_path / "fresh")
+    convert(BlendedMVSConverter, root, fresh, shard_bytes=20000)
+    assert shard_bytes(folder(out)) == shard_bytes(folder(fresh))
+
+
 def test_parts_are_disjoint_and_merge_to_the_whole(raw, tmp_path):
     root, truth = raw
     out = str(tmp_path / "parts")
@@ -86,9 +93,7 @@ def test_scene_filter_then_full_run_equals_a_fresh_run(raw, tmp_path):
     assert s.converted == 2 and sorted(ShardDataset(folder(out)).scene_names()) == [names[1], names[3]]
     s = convert(BlendedMVSConverter, root, out, shard_bytes=20000)
     assert s.converted == 3 and s.skipped == 2
-    fresh = str(tmp_path / "fresh")
-    convert(BlendedMVSConverter, root, fresh, shard_bytes=20000)
-    assert shard_bytes(folder(out)) == shard_bytes(folder(fresh))
+    assert_same_as_fresh(root, out, tmp_path)
 
 
 def test_fixed_scene_after_failure_is_inserted_in_order(raw, tmp_path):
@@ -107,9 +112,7 @@ def test_fixed_scene_after_failure_is_inserted_in_order(raw, tmp_path):
     s = convert(BlendedMVSConverter, bad, out, shard_bytes=20000)
     assert s.failed == 0 and s.converted == 1
     assert json.load(open(os.path.join(folder(out), "failures.json"))) == []
-    fresh = str(tmp_path / "fresh")
-    convert(BlendedMVSConverter, root, fresh, shard_bytes=20000)
-    assert shard_bytes(folder(out)) == shard_bytes(folder(fresh))
+    assert_same_as_fresh(root, out, tmp_path)
 
 
 def test_changed_options_reconvert(raw, tmp_path):
