@@ -187,10 +187,16 @@ class ViewBatch:
         for v, tensors in enumerate(self._tensors):
             batch = {k: t[:n] for k, t in tensors.items()}
             rest = [item[v] for item in self._rest]
-            batch.update({k: torch.tensor([bool(x[k]) for x in rest], dtype=torch.bool) for k in FLAG_KEYS})
-            batch.update({k: [str(x[k]) for x in rest] for k in NAME_KEYS})
+            batch.update(_flags_and_names(rest))
             out.append(batch)
         return out
+
+
+def _flags_and_names(views: list[dict]) -> dict:
+    """The batched ``FLAG_KEYS`` (bool tensors) and ``NAME_KEYS`` (lists of str) of one view position."""
+    out = {k: torch.tensor([bool(x[k]) for x in views], dtype=torch.bool) for k in FLAG_KEYS}
+    out.update({k: [str(x[k]) for x in views] for k in NAME_KEYS})
+    return out
 
 
 def _batch_tensor(shape: tuple[int, ...], dtype, shared: bool) -> torch.Tensor:
@@ -232,7 +238,6 @@ def collate_views(items: list[list[dict]]) -> list[dict]:
                 raise ValueError(f"view {v}: {k} shapes differ across items: {sorted({tuple(x[k].shape) for x in views})}")
             out_k = _batch_tensor((len(views),) + tuple(first.shape), first.numpy().dtype, shared)
             batch[k] = torch.stack([x[k] for x in views], out=out_k)
-        batch.update({k: torch.tensor([bool(x[k]) for x in views], dtype=torch.bool) for k in FLAG_KEYS})
-        batch.update({k: [str(x[k]) for x in views] for k in NAME_KEYS})
+        batch.update(_flags_and_names(views))
         out.append(batch)
     return out
