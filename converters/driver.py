@@ -36,18 +36,16 @@ from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
 import dataclasses
 import glob
-import importlib
 import inspect
-import multiprocessing
 import os
 import re
 import shutil
 import sys
 import textwrap
 import time
-from typing import Iterator
 
 import OpenEXR
 from tqdm import tqdm
@@ -55,14 +53,16 @@ from tqdm import tqdm
 from datasets import cli
 from datasets import format as fmt
 from datasets import io
+from datasets import malloc
 from datasets import manifest as mf
 from datasets import storage
 from datasets.format import SceneRef
 
 from .base import ConversionError, Converter
-from .packing import Packer, kept_shard_prefix
+from .packing import Packer, SpeculativeScene, kept_shard_prefix
 from .part_manifest import PartManifest, flat_failures, group_failures
 from .staging import DOWNSCALE_DEPTH_RULE, StagingDir, stage_scene
+from .workers import StagingPool
 
 DEFAULT_SHARD_BYTES = 1_000_000_000
 CRASH_ENV = "MAPSHARDS_CRASH_AFTER_SCENES"  # tests: simulate a kill after packing this many scenes
@@ -156,16 +156,6 @@ def fingerprint(converter: Converter, opts: RunOptions) -> dict:
             **({"max_side_depth": converter.max_side_depth or DOWNSCALE_DEPTH_RULE} if opts.max_side else {})}
 
 
-def _converter_from_path(path: str, config) -> Converter:
-    module, _, qual = path.partition(":")
-    return getattr(importlib.import_module(module), qual)(config)
-
-
-def _worker(job):
-    cls_path, config, scene, staging, opts = job
-    return stage_scene(_converter_from_path(cls_path, config), scene, staging, opts)
-
-
 def remove_other_partitionings(out_dir: str, dataset: str, of: int) -> None:
     """A run with N parts supersedes the output of any run with a different number of parts."""
     for (i, n), path in mf.part_files(out_dir).items():
@@ -185,6 +175,9 @@ def run(converter: Converter, opts: RunOptions) -> Summary:
     # One process with ZIP depth: let OpenEXR compress a depth map's line blocks on every core
     # (same bytes; ZIP is most of a frame's cost). zstd and none got slower with OpenEXR's thread
     # pool, and worker processes stay single-threaded.
+    # Every frame allocates and frees megabytes: keep freed memory for the next one (datasets.malloc;
+    # process-wide, inherited by forked workers).
+    malloc.keep_freed_memory()
     threads = OpenEXR.global_thread_count()
     OpenEXR.set_global_thread_count((os.cpu_count() or 1) if opts.workers <= 1 and opts.depth_compression == "zip" else 0)
     try:
@@ -311,58 +304,101 @@ class PartRun:
         return kept, dissolved, todo, attempt
 
     # ------------------------------------------------------------ converting and packing
-    def _results(self, jobs: list[SceneRef]) -> Iterator[dict]:
-        """Staging results in scene order, from worker processes when asked for."""
-        if self.opts.workers > 1 and len(jobs) > 1:
-            c = self.converter
-            cls_path = f"{type(c).__module__}:{type(c).__qualname__}"
-            ctx = multiprocessing.get_context("spawn")
-            with ctx.Pool(min(self.opts.workers, len(jobs))) as pool:
-                yield from pool.imap(_worker, [(cls_path, c.config, s, self.staging, self.opts) for s in jobs],
-                                     chunksize=1)
-                # Let the workers exit on their own: the pool's terminate() (on leaving the block)
-                # sends SIGTERM, which pycolmap's signal handler reports as a crash with a stack trace.
-                pool.close()
-                pool.join()
+    def _stage_in_process(self, scene: SceneRef, packer: Packer) -> dict:
+        result = stage_scene(self.converter, scene, self.staging, self.opts)
+        self._pack_staged(scene, result, packer)
+        return result
+
+    def _stage_in_pool(self, scene: SceneRef, packer: Packer, pool: StagingPool) -> dict:
+        """Pack the scene's frames as its worker stages them (``packing.SpeculativeScene``)."""
+        if pool.finished(scene):  # done before its turn: pack it from its staging files
+            pool.discard(scene)
+            result = pool.result()
+            self._pack_staged(scene, result, packer)
+            return result
+        speculative = SpeculativeScene(packer, scene.name)
+        src, src_path = None, None
+        try:
+            for path, row in pool.frames(scene):
+                if speculative.stopped:
+                    continue
+                if path != src_path:
+                    if src is not None:
+                        src.close()
+                    try:
+                        src, src_path = open(path, "rb"), path
+                    except FileNotFoundError:  # already committed under its final name
+                        speculative.stopped = True
+                        continue
+                speculative.add(src, row)
+        finally:
+            if src is not None:
+                src.close()
+        result = pool.result()
+        if "ok" in result:
+            info = self.staging.load(scene)
+            speculative.finish(self.staging.paths(scene)[0], info["entry"], info["bytes"])
+            self._committed_to_packer(scene, info["entry"])
         else:
-            for scene in jobs:
-                yield stage_scene(self.converter, scene, self.staging, self.opts)
+            speculative.finish(None, None)
+        return result
+
+    def _pack_staged(self, scene: SceneRef, result: dict | None, packer: Packer) -> None:
+        if result is not None and "ok" not in result:
+            return
+        info = self.staging.load(scene)
+        packer.add_scene(scene.name, self.staging.paths(scene)[0], info["entry"], info["bytes"])
+        self._committed_to_packer(scene, info["entry"])
+
+    def _committed_to_packer(self, scene: SceneRef, entry: dict) -> None:
+        manifest, failures = self.manifest, self.manifest.failures
+        manifest.packed(scene.name, entry, on_commit=lambda s=scene: self.staging.remove(s))
+        failures.pop(scene.name, None)
+        if entry.get("damaged"):
+            failures[scene.name] = [dict(scene=scene.name, **d, kind="damaged") for d in entry["damaged"]]
+
+    def _report(self, scene: SceneRef, result: dict) -> bool:
+        """Record a staging result; whether the scene is in the output."""
+        manifest, failures = self.manifest, self.manifest.failures
+        if "skipped_scene" in result:
+            manifest.skipped_scenes[scene.name] = result["skipped_scene"]
+            tqdm.write(f"SKIPPED {self.name}/{scene.name}: {result['skipped_scene']['file']}: "
+                       f"{result['skipped_scene']['reason']}")
+            return False
+        if "failed" in result:
+            failures[scene.name] = [result["failed"]]
+            self.summary.failed += 1
+            tqdm.write(f"FAILED {self.name}/{scene.name}: {result['failed']['file']}: {result['failed']['error']}")
+            return False
+        self.summary.converted += 1
+        for d in result["damaged"]:
+            tqdm.write(f"DAMAGED FRAME {self.name}/{scene.name}/{d['frame']}: {d['file']}: {d['error']}")
+        return True
 
     def _convert_and_pack(self, todo: list[SceneRef], attempt: set[str], next_shard: int) -> None:
-        manifest, failures = self.manifest, self.manifest.failures
+        manifest = self.manifest
         packer = Packer(self.out_dir, self.prefix, self.opts.shard_bytes, next_shard, manifest.shard_closed)
-        results = self._results([s for s in todo if s.name in attempt])
-        crash_after = int(os.environ.get(CRASH_ENV, "0") or 0)
-        packed = 0
-        bar = tqdm(todo, desc=self.name, unit="scene", disable=not self.opts.progress, dynamic_ncols=True)
-        for scene in bar:
-            if scene.name in attempt:
-                result = next(results)
-                if "skipped_scene" in result:
-                    manifest.skipped_scenes[scene.name] = result["skipped_scene"]
-                    tqdm.write(f"SKIPPED {self.name}/{scene.name}: {result['skipped_scene']['file']}: "
-                               f"{result['skipped_scene']['reason']}")
+        jobs = [s for s in todo if s.name in attempt]
+        with contextlib.ExitStack() as stack:
+            pool = None
+            if self.opts.workers > 1 and len(jobs) > 1:
+                pool = stack.enter_context(StagingPool(self.converter, self.staging, self.opts, jobs))
+            crash_after = int(os.environ.get(CRASH_ENV, "0") or 0)
+            packed = 0
+            bar = tqdm(todo, desc=self.name, unit="scene", disable=not self.opts.progress, dynamic_ncols=True)
+            for scene in bar:
+                if scene.name not in attempt:
+                    self._pack_staged(scene, None, packer)
+                elif pool is not None:
+                    if not self._report(scene, self._stage_in_pool(scene, packer, pool)):
+                        continue
+                elif not self._report(scene, self._stage_in_process(scene, packer)):
                     continue
-                if "failed" in result:
-                    failures[scene.name] = [result["failed"]]
-                    self.summary.failed += 1
-                    tqdm.write(f"FAILED {self.name}/{scene.name}: {result['failed']['file']}: {result['failed']['error']}")
-                    continue
-                self.summary.converted += 1
-                for d in result["damaged"]:
-                    tqdm.write(f"DAMAGED FRAME {self.name}/{scene.name}/{d['frame']}: {d['file']}: {d['error']}")
-            info = self.staging.load(scene)
-            entry = info["entry"]
-            packer.add_scene(scene.name, self.staging.paths(scene)[0], entry, info["bytes"])
-            manifest.packed(scene.name, entry, on_commit=lambda s=scene: self.staging.remove(s))
-            failures.pop(scene.name, None)
-            if entry.get("damaged"):
-                failures[scene.name] = [dict(scene=scene.name, **d, kind="damaged") for d in entry["damaged"]]
-            packed += 1
-            bar.set_postfix(frames=manifest.pending_frames + sum(e["frame_count"] for e in manifest.scenes.values()))
-            if crash_after and packed >= crash_after:
-                raise SimulatedCrash(f"simulated crash after {packed} scenes")
-        bar.close()
+                packed += 1
+                bar.set_postfix(frames=manifest.pending_frames + sum(e["frame_count"] for e in manifest.scenes.values()))
+                if crash_after and packed >= crash_after:
+                    raise SimulatedCrash(f"simulated crash after {packed} scenes")
+            bar.close()
         packer.close_shard()
         assert manifest.all_committed, "every packed scene is committed once the last shard closes"
 

@@ -57,12 +57,75 @@ class Packer:
                     self._open()
                 if not self.scenes_in_shard or self.scenes_in_shard[-1] != scene_name:
                     self.scenes_in_shard.append(scene_name)
-                src.seek(offset)
-                data = src.read(length)
-                if len(data) != length:
-                    raise ValueError(f"{tar_path}: staged scene truncated")
-                row[2], row[3] = self.name, self.writer.write(data)
+                try:
+                    row[2], row[3] = self.name, self.writer.copy_from(src, offset, length)
+                except ValueError:
+                    raise ValueError(f"{tar_path}: staged scene truncated") from None
                 self.samples += 1
+
+    def snapshot(self) -> tuple:
+        return (self.writer, self.writer.mark() if self.writer else None, self.samples, list(self.scenes_in_shard))
+
+    def restore(self, snap: tuple) -> None:
+        """Undo what was appended since ``snapshot``, provided no shard was closed in between."""
+        writer, mark, self.samples, self.scenes_in_shard = snap
+        if writer is None and self.writer is not None:
+            self.writer.abort()  # the shard was opened for what is undone
+        elif writer is not None:
+            writer.rewind(mark)
+        self.writer = writer
+
+
+class SpeculativeScene:
+    """A scene's frames packed while its worker is still converting the rest of it.
+
+    ``Packer.add_scene`` decides where a scene goes from its total size, which is known only
+    when the scene is finished. Frames are appended ahead of that decision as long as the
+    whole scene so far fits in the open shard, which is exactly when ``add_scene`` would have put
+    them at the same offsets. ``finish`` keeps them when every frame of the finished scene was
+    placed so; otherwise (the scene grew past the shard, failed, or dropped out) it undoes them,
+    and a finished scene is then packed by ``add_scene``. So the shards are the same bytes as
+    packing finished scenes only.
+    """
+
+    def __init__(self, packer: Packer, scene_name: str):
+        self.packer, self.scene_name = packer, scene_name
+        self._snap = packer.snapshot()
+        self._start = packer.writer.size if packer.writer else 0
+        self._bytes = 0
+        self.placed: list[tuple[list, str, int]] = []  # (staged row, shard name, offset in it)
+        self.stopped = False
+
+    def add(self, src, row: list) -> None:
+        """Append one staged frame (``row`` = [name, key, None, offset in ``src``, length]) if it still fits."""
+        p = self.packer
+        length = row[4]
+        if self.stopped or self._start + self._bytes + length > p.target:
+            self.stopped = True
+            return
+        if p.writer is None:
+            p._open()
+        if not p.scenes_in_shard or p.scenes_in_shard[-1] != self.scene_name:
+            p.scenes_in_shard.append(self.scene_name)
+        self.placed.append((row, p.name, p.writer.copy_from(src, row[3], length)))
+        self._bytes += length
+        p.samples += 1
+
+    def finish(self, tar_path: str | None, entry: dict | None, scene_bytes: int = 0) -> bool:
+        """The scene is done: ``entry`` and its staged tar, or None when it will not be in the output.
+        Returns whether the frames packed ahead were kept."""
+        rows = entry["frames"] if entry else []
+        kept = entry is not None and not self.stopped and len(self.placed) == len(rows) and all(
+            [r[0], r[1], r[3], r[4]] == [s[0], s[1], s[3], s[4]] for r, (s, _, _) in zip(rows, self.placed))
+        if kept:
+            for r, (_, shard, offset) in zip(rows, self.placed):
+                r[2], r[3] = shard, offset
+            return True
+        if self.placed or self.packer.writer is not self._snap[0]:
+            self.packer.restore(self._snap)
+        if entry is not None:
+            self.packer.add_scene(self.scene_name, tar_path, entry, scene_bytes)
+        return False
 
 
 def kept_shard_prefix(old_shards: list[dict], order: list[str], committed: dict[str, dict],

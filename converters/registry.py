@@ -14,7 +14,7 @@ import pkgutil
 
 from .base import Converter
 
-HELPERS = frozenset({"base", "driver", "staging", "packing", "part_manifest", "camera", "colmap", "raycast",
+HELPERS = frozenset({"base", "driver", "workers", "staging", "packing", "part_manifest", "camera", "colmap", "raycast",
                      "splits", "orientation", "depth_resample", "remote",
                      "toolkit", "registry"})
 """Modules and packages of ``converters/`` that are shared helpers, not dataset converters."""

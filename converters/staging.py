@@ -122,8 +122,10 @@ def _unexpected(converter: Converter, exc: Exception) -> tuple[str | None, str]:
 class _FrameWriter:
     """Encodes a scene's frames into its staging tar and keeps the frame rows."""
 
-    def __init__(self, converter: Converter, scene: SceneRef, writer: tarfiles.HashingWriter, opts: "RunOptions"):
+    def __init__(self, converter: Converter, scene: SceneRef, writer: tarfiles.HashingWriter, opts: "RunOptions",
+                 on_frame=None):
         self.converter, self.scene, self.writer, self.opts = converter, scene, writer, opts
+        self.on_frame = on_frame
         self.rows: list[list] = []
         self.keys: set[str] = set()
         self.frames_with_depth = 0
@@ -142,6 +144,9 @@ class _FrameWriter:
         offset, length = self.writer.write_chunks(tarfiles.sample_chunks(key, members))
         self.rows.append([frame.name, key.split("__", 1)[1], None, offset, length])
         self.frames_with_depth += frame.depth is not None
+        if self.on_frame is not None:
+            self.writer.flush()
+            self.on_frame(self.writer.path, self.rows[-1])
 
 
 def _frames_per_frame(converter: Converter, scene: SceneRef, out: _FrameWriter, skipped: list, damaged: list):
@@ -163,8 +168,12 @@ def _frames_per_frame(converter: Converter, scene: SceneRef, out: _FrameWriter, 
             damaged.append(failure_record(scene, file, reason, frame=ref.name))
 
 
-def stage_scene(converter: Converter, scene: SceneRef, staging: StagingDir, opts: "RunOptions") -> dict:
+def stage_scene(converter: Converter, scene: SceneRef, staging: StagingDir, opts: "RunOptions",
+                on_frame=None) -> dict:
     """Convert one scene into a staging tar.
+
+    ``on_frame(tmp_tar_path, row)``, when given, is called after each frame is in the (temporary)
+    staging tar and flushed: the driver packs frames from there while the scene goes on.
 
     Returns {"ok": entry, "skipped": [...], "damaged": [...]}, {"failed": failure record}, or
     {"skipped_scene": {scene, file, reason}} when ``list_frames`` raises a known hole: a scene the
@@ -178,7 +187,7 @@ def stage_scene(converter: Converter, scene: SceneRef, staging: StagingDir, opts
     # Staging is a cache between conversion and packing: only shards carry a sha256, and only
     # shards and manifests are fsynced (a staged scene that did not reach the disk is converted again).
     writer = tarfiles.HashingWriter(tmp, hashing=False, durable=False)
-    out = _FrameWriter(converter, scene, writer, opts)
+    out = _FrameWriter(converter, scene, writer, opts, on_frame)
     skipped: list[dict] = []
     damaged: list[dict] = []
     try:

@@ -63,6 +63,7 @@ class HashingWriter:
         self._sha = hashlib.sha256() if hashing else None
         self.durable = durable
         self.size = 0
+        self._buffer = bytearray()
 
     def write(self, data: bytes) -> int:
         offset = self.size
@@ -78,6 +79,36 @@ class HashingWriter:
         for c in chunks:
             self.write(c)
         return offset, self.size - offset
+
+    def copy_from(self, src, offset: int, length: int) -> int:
+        """Append ``length`` bytes of the open binary file ``src`` from ``offset``; returns where they went.
+
+        Through one reused buffer: packing copies every staged frame, and a fresh ``bytes`` per
+        frame costs an allocation and its page faults each time."""
+        if len(self._buffer) < length:
+            self._buffer = bytearray(length)
+        view = memoryview(self._buffer)[:length]
+        src.seek(offset)
+        got = src.readinto(view)
+        if got != length:
+            raise ValueError(f"{getattr(src, 'name', src)}: span at {offset}+{length} runs past the end of the file")
+        return self.write(view)
+
+    def flush(self) -> None:
+        """Hand what was written to the OS, so another process can read it (no fsync)."""
+        self._f.flush()
+
+    def mark(self) -> tuple:
+        """The writer's state now, for ``rewind``."""
+        return self.size, (self._sha.copy() if self._sha is not None else None)
+
+    def rewind(self, mark: tuple) -> None:
+        """Forget everything written since ``mark``: the file is truncated and the hash restored."""
+        size, sha = mark
+        self._f.flush()
+        self._f.truncate(size)
+        self._f.seek(size)
+        self.size, self._sha = size, sha
 
     def close(self) -> str | None:
         """Terminate the archive, fsync (if durable) and close; returns the hex sha256 of the whole file (if hashing)."""
