@@ -12,8 +12,8 @@ benchmark size (BlendedMVS: 768x576), and, in the same run, measures
 Each is run ``--repeats`` times, interleaved so that load from other processes hits all of them
 alike; the median is reported. It prints frames per second and the ratios conversion / raw copy
 (the targets for BlendedMVS: >= 0.5 with 1 worker, >= 0.9 with 2 workers on a 2-core machine).
-Worker start-up (spawning a process that imports the converter) is printed on its own line: it is
-paid once per run, so a short benchmark understates what ``--workers 2`` gives on a real dataset.
+Worker start-up (starting a process the way the driver does, fork by default, and importing the
+converter in it) is printed on its own line: it is paid once per run.
 
     python benchmarks/convert_throughput.py [--frames 160] [--scenes 4] [--datasets blendedmvs mpsd ...]
 
@@ -37,7 +37,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from converters import driver  # noqa: E402
+from converters import driver, workers  # noqa: E402
 from converters.registry import converter_class, datasets_with_fakes  # noqa: E402
 from datasets import io  # noqa: E402
 
@@ -77,9 +77,10 @@ def _started(name: str) -> str:
 
 
 def worker_startup(name: str) -> float:
-    """Seconds to start the driver's kind of worker process and import the converter in it."""
+    """Seconds to start the driver's kind of worker process (``converters.workers.start_method``) and
+    import the converter in it."""
     t0 = time.perf_counter()
-    with multiprocessing.get_context("spawn").Pool(1) as pool:
+    with multiprocessing.get_context(workers.start_method()).Pool(1) as pool:
         pool.apply(_started, (name,))
     return time.perf_counter() - t0
 
@@ -124,7 +125,7 @@ def main(argv=None) -> int:
     print(f"# convert_throughput  {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}  "
           f"{platform.node()} {platform.machine()} {os.cpu_count()} cpus, python {platform.python_version()}, "
           f"load {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; BlendedMVS: median of {args.repeats}, others: 1 run")
-    print(f"# worker start-up (spawn + import converters.{names[0]}): {worker_startup(names[0]):.2f} s, "
+    print(f"# worker start-up ({workers.start_method()} + import converters.{names[0]}): {worker_startup(names[0]):.2f} s, "
           f"included in every --workers > 1 time below")
     cols = "".join(f" {f'{w}w f/s':>8} {f'{w}w ratio':>8}" for w in args.workers)
     print(f"{'dataset':<22} {'frames':>6} {'size':>9} {'raw MB':>7} {'out MB':>7} {'copy f/s':>9}{cols}")
