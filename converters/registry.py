@@ -16,7 +16,7 @@ from .base import Converter
 
 HELPERS = frozenset({"base", "driver", "staging", "packing", "part_manifest", "camera", "colmap", "raycast",
                      "splits", "orientation", "depth_resample", "remote",
-                     "toolkit", "registry"})
+                     "toolkit", "registry", "ply"})
 """Modules and packages of ``converters/`` that are shared helpers, not dataset converters."""
 
 
