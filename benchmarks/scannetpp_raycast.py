@@ -12,9 +12,17 @@ measures, in the same run,
 and prints frames per second of both and the ratio (target: conversion >= 0.8x the ray caster).
 The conversion also pays loading the mesh and building its BVH once per scene, measured in the
 same run and printed; ``ratio/frame`` leaves that one-time cost out (caster time / (conversion
-time - setup)), which is what a real scene of hundreds of frames sees.
+time - setup)).
 
-    python benchmarks/scannetpp_raycast.py [--frames 6] [--triangles 1000000] [--depth-compression b44 zip]
+``--frames`` takes one or more scene sizes (frames + the one test frame each), each a fresh tree:
+the default 8 (9 frames) is the hard case for amortising the per-scene set-up; a real ScanNet++
+DSLR scene has a few hundred images, so also run e.g. ``--frames 8 48``.
+
+The caster alone is ``MeshRaycaster.z_depth``, the call the converter makes: the same rays (each
+frame's K and pose as stored), the same resolution, the same embree calls (chunks of
+``raycast._CHUNK_RAYS`` rays), with the same caster object (BVH already built).
+
+    python benchmarks/scannetpp_raycast.py [--frames 8 [48 ...]] [--triangles 1000000] [--depth-compression b44 zip]
 """
 
 from __future__ import annotations
@@ -66,45 +74,50 @@ def room_mesh(mesh_from_scene: np.ndarray, triangles: int, seed: int = 0) -> tri
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--frames", type=int, default=8, help="frames of the one scene")
+    ap.add_argument("--frames", type=int, nargs="+", default=[8], help="frames of the one scene (one tree each)")
     ap.add_argument("--triangles", type=int, default=1_000_000)
     ap.add_argument("--depth-compression", nargs="+", default=[io.DEFAULT_DEPTH_COMPRESSION, "zip"])
     args = ap.parse_args(argv)
     work = tempfile.mkdtemp(prefix="mapshards-scannetpp-bench-")
     try:
-        raw = os.path.join(work, "raw")
-        fake.write(raw, n_scenes=1, n_frames=args.frames, width=WIDTH, height=HEIGHT)
-        scene = fake.scene_id(0)[0]
-        mesh_path = os.path.join(raw, "data", scene, "scans", fake.MESH_FILE)
         mesh = room_mesh(fake.mesh_world_from_scene(0), args.triangles)
-        with open(mesh_path, "wb") as fh:
-            fh.write(mesh.export(file_type="ply", encoding="binary"))
-        t0 = time.perf_counter()
-        caster = MeshRaycaster.from_file(mesh_path)
-        caster.z_depth(np.array([[100.0, 0, 2], [0, 100, 2], [0, 0, 1]]), np.eye(4), 4, 4)  # builds the BVH
-        t_setup = time.perf_counter() - t0
+        mesh_bytes = mesh.export(file_type="ply", encoding="binary")
         load = os.getloadavg()
         print(f"# scannetpp_raycast  {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}  {platform.node()} "
               f"{os.cpu_count()} cpus, load {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; {len(mesh.faces)} triangles, "
-              f"{WIDTH}x{HEIGHT}; mesh load + BVH {t_setup:.2f} s per scene (paid by the conversion, not by the caster alone)")
-        print(f"{'depth':<6} {'frames':>6} {'convert f/s':>12} {'raycast f/s':>12} {'ratio':>6} {'ratio/frame':>11}")
-        for comp in args.depth_compression:
-            out = os.path.join(work, f"out-{comp}")
+              f"{WIDTH}x{HEIGHT}; setup = mesh load + BVH per scene (paid by the conversion, not by the caster alone)")
+        print(f"{'depth':<6} {'frames':>6} {'setup s':>7} {'convert f/s':>12} {'raycast f/s':>12} {'ratio':>6} "
+              f"{'ratio/frame':>11}")
+        for n_frames in args.frames:
+            raw = os.path.join(work, f"raw-{n_frames}")
+            fake.write(raw, n_scenes=1, n_frames=n_frames, width=WIDTH, height=HEIGHT)
+            scene = fake.scene_id(0)[0]
+            mesh_path = os.path.join(raw, "data", scene, "scans", fake.MESH_FILE)
+            with open(mesh_path, "wb") as fh:
+                fh.write(mesh_bytes)
             t0 = time.perf_counter()
-            s = driver.run(ScanNetPPConverter(ScanNetPPConverter.config_class(root=raw)),
-                           driver.RunOptions(out=out, workers=1, progress=False, depth_compression=comp))
-            t_conv = time.perf_counter() - t0
-            if s.failed or s.frames_damaged:
-                raise RuntimeError(f"conversion failed: {s.failures[:2]}")
-            ds = ShardDataset(os.path.join(out, "scannetpp"))
-            cams = [(f.K, f.world_from_cam) for f in (ds.read_frame(scene, n) for n in ds.scene(scene).frame_names)]
-            t0 = time.perf_counter()
-            for K, T in cams:
-                caster.z_depth(K, T, WIDTH, HEIGHT)
-            t_cast = time.perf_counter() - t0
-            n = len(cams)
-            print(f"{comp:<6} {n:>6} {n / t_conv:>12.3f} {n / t_cast:>12.3f} {t_cast / t_conv:>6.2f} "
-                  f"{t_cast / (t_conv - t_setup):>11.2f}", flush=True)
+            caster = MeshRaycaster.from_file(mesh_path)
+            caster.z_depth(np.array([[100.0, 0, 2], [0, 100, 2], [0, 0, 1]]), np.eye(4), 4, 4)
+            t_setup = time.perf_counter() - t0
+            for comp in args.depth_compression:
+                out = os.path.join(work, f"out-{n_frames}-{comp}")
+                t0 = time.perf_counter()
+                s = driver.run(ScanNetPPConverter(ScanNetPPConverter.config_class(root=raw)),
+                               driver.RunOptions(out=out, workers=1, progress=False, depth_compression=comp))
+                t_conv = time.perf_counter() - t0
+                if s.failed or s.frames_damaged:
+                    raise RuntimeError(f"conversion failed: {s.failures[:2]}")
+                ds = ShardDataset(os.path.join(out, "scannetpp"))
+                cams = [(f.K, f.world_from_cam) for f in (ds.read_frame(scene, n) for n in ds.scene(scene).frame_names)]
+                t0 = time.perf_counter()
+                for K, T in cams:
+                    caster.z_depth(K, T, WIDTH, HEIGHT)
+                t_cast = time.perf_counter() - t0
+                n = len(cams)
+                print(f"{comp:<6} {n:>6} {t_setup:>7.2f} {n / t_conv:>12.3f} {n / t_cast:>12.3f} "
+                      f"{t_cast / t_conv:>6.2f} {t_cast / (t_conv - t_setup):>11.2f}", flush=True)
+                shutil.rmtree(out, ignore_errors=True)
+            shutil.rmtree(raw, ignore_errors=True)
         load = os.getloadavg()
         print(f"# load at the end {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
     finally:

@@ -18,7 +18,7 @@ COLMAP or nerfstudio parameters must be given ``cx - 0.5, cy - 0.5`` (``from_col
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -176,6 +176,8 @@ class UndistortionMaps:
     K: np.ndarray
     width: int
     height: int
+    _nearest: dict = field(default_factory=dict, repr=False, compare=False)
+    """remap_nearest's flat source index of every target pixel, by source (height, width)."""
 
 
 def undistortion_maps(model: CameraModel, K_new: np.ndarray, width: int, height: int) -> UndistortionMaps:
@@ -199,8 +201,12 @@ def remap_image(image: np.ndarray, maps: UndistortionMaps) -> np.ndarray:
 
 def remap_nearest(array: np.ndarray, maps: UndistortionMaps, fill=0) -> np.ndarray:
     """Nearest-neighbour resampling (masks, ids): each target takes the source pixel under its ray."""
-    cols = np.clip(np.rint(maps.map_x), 0, array.shape[1] - 1).astype(np.int64)
-    rows = np.clip(np.rint(maps.map_y), 0, array.shape[0] - 1).astype(np.int64)
-    out = array[rows, cols]
+    h, w = array.shape[:2]
+    flat = maps._nearest.get((h, w))
+    if flat is None:  # once per camera and source size, not per frame
+        cols = np.clip(np.rint(maps.map_x), 0, w - 1).astype(np.int64)
+        rows = np.clip(np.rint(maps.map_y), 0, h - 1).astype(np.int64)
+        flat = maps._nearest[(h, w)] = rows * w + cols
+    out = array.reshape(h * w, *array.shape[2:])[flat]
     out[~maps.valid] = fill
     return out

@@ -109,6 +109,18 @@ class MeshRaycaster:
         mesh = trimesh.load(path, process=False, force="mesh")
         return cls(TriangleMesh(mesh.vertices, mesh.faces))
 
+    def first_triangles(self, centre: np.ndarray, directions: np.ndarray) -> np.ndarray:
+        """(n,) int32 index of the first triangle each ray centre + t directions (n, 3), t >= 0, hits; -1 on a miss.
+
+        The same as trimesh's ``RayMeshIntersector(mesh).intersects_first`` for rays from one point.
+        """
+        centre = check_shape("centre", np.asarray(centre, np.float64), (3,))
+        directions = check_shape("directions", np.asarray(directions), (None, 3))
+        # One origin for every ray: embree's frame once (rounded to float32 first, as trimesh does).
+        origin = ((centre.astype(np.float32).astype(np.float64) - self._origin) * self._scale).astype(np.float32)
+        unit = _unit_rows(directions.astype(np.float32)).astype(np.float32)
+        return self._scene.run(np.broadcast_to(origin, unit.shape), unit)
+
     def z_depth(self, K: np.ndarray, world_from_cam: np.ndarray, width: int, height: int) -> np.ndarray:
         """(H, W) float32 z-depth of a pinhole camera, 0 where the ray misses."""
         K = check_shape("K", K, (3, 3))
@@ -129,13 +141,10 @@ class MeshRaycaster:
         dirs = d_cam.reshape(-1, 3) @ T[:3, :3].T
         centre = T[:3, 3]
         optical_axis = T[:3, 2]
-        # Every ray starts at the centre: embree's origin once (float32 first, as trimesh rounds it).
-        origin = ((centre.astype(np.float32).astype(np.float64) - self._origin) * self._scale).astype(np.float32)
         depth = np.zeros(len(dirs), np.float64)
         for start in range(0, len(dirs), _CHUNK_RAYS):
             chunk = dirs[start:start + _CHUNK_RAYS]
-            unit = _unit_rows(chunk.astype(np.float32)).astype(np.float32)
-            tri = self._scene.run(np.broadcast_to(origin, unit.shape), unit)
+            tri = self.first_triangles(centre, chunk)
             if (tri >= 0).all():  # every ray hit (a room from inside): no gathers
                 rays, d = slice(start, start + len(chunk)), chunk
             else:

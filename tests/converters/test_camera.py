@@ -79,3 +79,20 @@ def test_depth_through_undistortion_maps_keeps_planes_and_drops_edges():
     out = resample_depth(holes, maps.map_x, maps.map_y)
     # target (r, c) samples source (r + 0.4, c + 0.3): the four targets around the hole are invalid, no more
     assert (out[9:11, 9:11] == 0).all() and (out[8, 8:12] == 2.0).all() and (out[11, 8:12] == 2.0).all()
+
+
+def test_remap_nearest_takes_the_pixel_under_each_ray_for_every_source_size():
+    # The nearest indices are kept on the maps per source size: a second source size must not reuse
+    # the first's.
+    model = camera.OpenCV(40, 30, 30.0, 31.0, 19.6, 14.2, k1=-0.2, k2=0.05)
+    maps = camera.undistortion_maps(model, np.array([[25.0, 0, 19.5], [0, 26, 14.5], [0, 0, 1]]), 36, 28)
+    rng = np.random.default_rng(0)
+    for shape in [(30, 40), (30, 40, 2), (15, 20)]:
+        src = rng.integers(1, 255, shape).astype(np.uint8)
+        rows = np.clip(np.rint(maps.map_y), 0, shape[0] - 1).astype(int)
+        cols = np.clip(np.rint(maps.map_x), 0, shape[1] - 1).astype(int)
+        want = src[rows, cols]
+        want[~maps.valid] = 0
+        got = camera.remap_nearest(src, maps)
+        assert got.shape == want.shape
+        np.testing.assert_array_equal(got, want)

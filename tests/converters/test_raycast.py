@@ -3,7 +3,7 @@ import pytest
 import trimesh
 
 from converters.raycast import MeshRaycaster
-from datasets.geometry import make_rigid, rotation_from_axis_angle
+from datasets.geometry import make_rigid, ray_directions, rotation_from_axis_angle
 from datasets.synthetic import look_at
 
 K = np.array([[20.0, 0, 15.3], [0, 21.0, 11.6], [0, 0, 1]])
@@ -65,3 +65,32 @@ def test_bad_inputs():
         caster.z_depth(K, np.eye(3), 4, 3)
     with pytest.raises(ValueError, match="d_cam"):
         caster.z_depth_of_rays(np.ones((5, 2)), np.eye(4))
+
+
+def test_first_triangles_are_trimesh_intersects_first():
+    # The embree set-up repeats trimesh's RayMeshIntersector (shift, scale, float32 rounding), so the
+    # same triangle is hit for every ray, grazing ones included: many small triangles far from the origin.
+    rng = np.random.default_rng(5)
+    mesh = trimesh.creation.icosphere(subdivisions=4, radius=2.0)
+    mesh.vertices += rng.normal(scale=0.01, size=mesh.vertices.shape) + [300.0, -20.0, 7.0]
+    mesh = trimesh.Trimesh(np.vstack([mesh.vertices, [[1e3, 1e3, 1e3]]]), mesh.faces, process=False)  # unused vertex
+    centre = np.array([300.3, -19.8, 1.0])
+    # Rays at the vertices and the edge midpoints: which of the touching triangles wins is decided
+    # by float32 rounding.
+    edges = mesh.vertices[mesh.edges_unique].mean(axis=1)
+    dirs = np.vstack([mesh.vertices[:-1], edges]) - centre
+    want = trimesh.ray.ray_pyembree.RayMeshIntersector(mesh).intersects_first(np.broadcast_to(centre, dirs.shape), dirs)
+    got = MeshRaycaster(mesh).first_triangles(centre, dirs)
+    assert (got >= 0).mean() > 0.9
+    np.testing.assert_array_equal(got, want)
+
+
+def test_rays_are_made_again_for_another_camera():
+    # A tilted plane (z = 3 + x / 2): depth depends on the rays, so stale cached rays would show.
+    v = np.array([[-4.0, -4, 1], [4, -4, 5], [4, 4, 5], [-4, 4, 1]])
+    caster = MeshRaycaster(trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3]], process=False))
+    K2 = K.copy()
+    K2[0, 0] *= 2
+    for k, (w, h) in [(K, (32, 24)), (K2, (32, 24)), (K2, (16, 12)), (K, (32, 24))]:
+        want = caster.z_depth_of_rays(ray_directions(k, w, h), np.eye(4))
+        np.testing.assert_array_equal(caster.z_depth(k, np.eye(4), w, h), want)
