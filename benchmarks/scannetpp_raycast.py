@@ -22,7 +22,11 @@ The caster alone is ``MeshRaycaster.z_depth``, the call the converter makes: the
 frame's K and pose as stored), the same resolution, the same embree calls (chunks of
 ``raycast._CHUNK_RAYS`` rays), with the same caster object (BVH already built).
 
-    python benchmarks/scannetpp_raycast.py [--frames 8 [48 ...]] [--triangles 1000000] [--depth-compression b44 zip]
+``--repeat N`` alternates N conversions and N caster runs per row and prints the medians (and each
+time): on a shared machine one run of each is not enough to see a 5 % difference.
+
+    python benchmarks/scannetpp_raycast.py [--frames 8 [48 ...]] [--repeat 3] [--triangles 1000000]
+                                           [--depth-compression b44 zip]
 """
 
 from __future__ import annotations
@@ -76,6 +80,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, nargs="+", default=[8], help="frames of the one scene (one tree each)")
     ap.add_argument("--triangles", type=int, default=1_000_000)
+    ap.add_argument("--repeat", type=int, default=1, help="conversions and caster runs per row (medians printed)")
     ap.add_argument("--depth-compression", nargs="+", default=[io.DEFAULT_DEPTH_COMPRESSION, "zip"])
     args = ap.parse_args(argv)
     work = tempfile.mkdtemp(prefix="mapshards-scannetpp-bench-")
@@ -100,23 +105,27 @@ def main(argv=None) -> int:
             caster.z_depth(np.array([[100.0, 0, 2], [0, 100, 2], [0, 0, 1]]), np.eye(4), 4, 4)
             t_setup = time.perf_counter() - t0
             for comp in args.depth_compression:
-                out = os.path.join(work, f"out-{n_frames}-{comp}")
-                t0 = time.perf_counter()
-                s = driver.run(ScanNetPPConverter(ScanNetPPConverter.config_class(root=raw)),
-                               driver.RunOptions(out=out, workers=1, progress=False, depth_compression=comp))
-                t_conv = time.perf_counter() - t0
-                if s.failed or s.frames_damaged:
-                    raise RuntimeError(f"conversion failed: {s.failures[:2]}")
-                ds = ShardDataset(os.path.join(out, "scannetpp"))
-                cams = [(f.K, f.world_from_cam) for f in (ds.read_frame(scene, n) for n in ds.scene(scene).frame_names)]
-                t0 = time.perf_counter()
-                for K, T in cams:
-                    caster.z_depth(K, T, WIDTH, HEIGHT)
-                t_cast = time.perf_counter() - t0
-                n = len(cams)
-                print(f"{comp:<6} {n:>6} {t_setup:>7.2f} {n / t_conv:>12.3f} {n / t_cast:>12.3f} "
-                      f"{t_cast / t_conv:>6.2f} {t_cast / (t_conv - t_setup):>11.2f}", flush=True)
-                shutil.rmtree(out, ignore_errors=True)
+                t_conv, t_cast = [], []
+                for rep in range(args.repeat):  # alternating, so a change in load hits both
+                    out = os.path.join(work, f"out-{n_frames}-{comp}")
+                    t0 = time.perf_counter()
+                    s = driver.run(ScanNetPPConverter(ScanNetPPConverter.config_class(root=raw)),
+                                   driver.RunOptions(out=out, workers=1, progress=False, depth_compression=comp))
+                    t_conv.append(time.perf_counter() - t0)
+                    if s.failed or s.frames_damaged:
+                        raise RuntimeError(f"conversion failed: {s.failures[:2]}")
+                    ds = ShardDataset(os.path.join(out, "scannetpp"))
+                    cams = [(f.K, f.world_from_cam) for f in (ds.read_frame(scene, n) for n in ds.scene(scene).frame_names)]
+                    t0 = time.perf_counter()
+                    for K, T in cams:
+                        caster.z_depth(K, T, WIDTH, HEIGHT)
+                    t_cast.append(time.perf_counter() - t0)
+                    shutil.rmtree(out, ignore_errors=True)
+                n, conv, cast = len(cams), float(np.median(t_conv)), float(np.median(t_cast))
+                print(f"{comp:<6} {n:>6} {t_setup:>7.2f} {n / conv:>12.3f} {n / cast:>12.3f} "
+                      f"{cast / conv:>6.2f} {cast / (conv - t_setup):>11.2f}  "
+                      f"(convert s {' '.join(f'{t:.2f}' for t in t_conv)}; raycast s {' '.join(f'{t:.2f}' for t in t_cast)})",
+                      flush=True)
             shutil.rmtree(raw, ignore_errors=True)
         load = os.getloadavg()
         print(f"# load at the end {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
