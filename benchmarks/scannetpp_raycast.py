@@ -11,8 +11,12 @@ measures, in the same run,
 
 and prints frames per second of both and the ratio (target: conversion >= 0.8x the ray caster).
 The conversion also pays loading the mesh and building its BVH once per scene, measured in the
-same run and printed; ``ratio/frame`` leaves that one-time cost out (caster time / (conversion
-time - setup)).
+same run and printed. Three ratios, from the strictest:
+
+- ``ratio``: caster time / conversion time; the caster is charged nothing for its mesh;
+- ``ratio+setup``: (setup + caster time) / conversion time: the ray caster as a program on its own
+  (read the mesh, build the BVH, cast these rays) against the whole conversion;
+- ``ratio/frame``: caster time / (conversion time - setup): what a scene of hundreds of frames sees.
 
 ``--frames`` takes one or more scene sizes (frames + the one test frame each), each a fresh tree:
 the default 8 (9 frames) is the hard case for amortising the per-scene set-up; a real ScanNet++
@@ -92,7 +96,7 @@ def main(argv=None) -> int:
               f"{os.cpu_count()} cpus, load {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; {len(mesh.faces)} triangles, "
               f"{WIDTH}x{HEIGHT}; setup = mesh load + BVH per scene (paid by the conversion, not by the caster alone)")
         print(f"{'depth':<6} {'frames':>6} {'setup s':>7} {'convert f/s':>12} {'raycast f/s':>12} {'ratio':>6} "
-              f"{'ratio/frame':>11}")
+              f"{'ratio+setup':>11} {'ratio/frame':>11}")
         for n_frames in args.frames:
             raw = os.path.join(work, f"raw-{n_frames}")
             fake.write(raw, n_scenes=1, n_frames=n_frames, width=WIDTH, height=HEIGHT)
@@ -123,7 +127,7 @@ def main(argv=None) -> int:
                     shutil.rmtree(out, ignore_errors=True)
                 n, conv, cast = len(cams), float(np.median(t_conv)), float(np.median(t_cast))
                 print(f"{comp:<6} {n:>6} {t_setup:>7.2f} {n / conv:>12.3f} {n / cast:>12.3f} "
-                      f"{cast / conv:>6.2f} {cast / (conv - t_setup):>11.2f}  "
+                      f"{cast / conv:>6.2f} {(cast + t_setup) / conv:>11.2f} {cast / (conv - t_setup):>11.2f}  "
                       f"(convert s {' '.join(f'{t:.2f}' for t in t_conv)}; raycast s {' '.join(f'{t:.2f}' for t in t_cast)})",
                       flush=True)
             shutil.rmtree(raw, ignore_errors=True)
