@@ -28,7 +28,7 @@ class Packer:
 
     def _open(self):
         self.name = f"{self.prefix}-{self.index:06d}.tar"
-        self.writer = tarfiles.HashingWriter(os.path.join(self.out_dir, self.name + ".tmp"))
+        self.writer = tarfiles.HashingWriter(os.path.join(self.out_dir, self.name + ".tmp"), hash_behind=True)
         self.samples, self.scenes_in_shard = 0, []
 
     def close_shard(self):

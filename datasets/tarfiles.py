@@ -8,6 +8,7 @@ copied verbatim into another tar, which is how scenes are packed into shards wit
 
 from __future__ import annotations
 
+import concurrent.futures
 import hashlib
 import io
 import os
@@ -50,6 +51,30 @@ def sample_bytes(key: str, members: list[tuple[str, bytes]]) -> bytes:
     return b"".join(sample_chunks(key, members))
 
 
+_RING = 3  # buffers in flight with hash_behind: one being hashed, one being copied, one spare
+
+
+class _HashBehind:
+    """sha256 updates on one thread, applied in the order given; ``wait`` for one buffer or all."""
+
+    def __init__(self):
+        self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="sha256")
+        self._pending: dict[int, concurrent.futures.Future] = {}
+
+    def update(self, turn: int, sha, view) -> None:
+        self._pending[turn] = self._pool.submit(sha.update, view)
+
+    def wait(self, turn: int | None = None) -> None:
+        for t in ([turn] if turn is not None else list(self._pending)):
+            future = self._pending.pop(t, None)
+            if future is not None:
+                future.result()
+
+    def close(self) -> None:
+        self.wait()
+        self._pool.shutdown()
+
+
 class HashingWriter:
     """Append-only file writer that tracks the position and the sha256 of everything written.
 
@@ -57,18 +82,22 @@ class HashingWriter:
     redo (a scene's staging tar), never for what a manifest lists.
     """
 
-    def __init__(self, path: str, hashing: bool = True, durable: bool = True):
+    def __init__(self, path: str, hashing: bool = True, durable: bool = True, hash_behind: bool = False):
         self.path = path
         self._f = open(path, "wb")
         self._sha = hashlib.sha256() if hashing else None
         self.durable = durable
         self.size = 0
-        self._buffer = bytearray()
+        self._buffers = [bytearray() for _ in range(_RING if hash_behind and hashing else 1)]
+        self._turn = 0
+        self._behind = _HashBehind() if hash_behind and hashing else None
 
     def write(self, data: bytes) -> int:
         offset = self.size
         self._f.write(data)
         if self._sha is not None:
+            if self._behind is not None:
+                self._behind.wait()
             self._sha.update(data)
         self.size += len(data)
         return offset
@@ -83,16 +112,28 @@ class HashingWriter:
     def copy_from(self, src, offset: int, length: int) -> int:
         """Append ``length`` bytes of the open binary file ``src`` from ``offset``; returns where they went.
 
-        Through one reused buffer: packing copies every staged frame, and a fresh ``bytes`` per
-        frame costs an allocation and its page faults each time."""
-        if len(self._buffer) < length:
-            self._buffer = bytearray(length)
-        view = memoryview(self._buffer)[:length]
+        Through reused buffers: packing copies every staged frame, and a fresh ``bytes`` per
+        frame costs an allocation and its page faults each time. With ``hash_behind`` the sha256
+        of the copy is computed on a thread while the next span is read and written (hashing
+        releases the GIL; it is most of a packed frame's time), in order, on a ring of buffers."""
+        turn = self._turn
+        if self._behind is not None:
+            self._behind.wait(turn)  # this buffer's previous contents are hashed
+        if len(self._buffers[turn]) < length:
+            self._buffers[turn] = bytearray(length)
+        view = memoryview(self._buffers[turn])[:length]
         src.seek(offset)
         got = src.readinto(view)
         if got != length:
             raise ValueError(f"{getattr(src, 'name', src)}: span at {offset}+{length} runs past the end of the file")
-        return self.write(view)
+        if self._behind is None:
+            return self.write(view)
+        at = self.size
+        self._f.write(view)
+        self._behind.update(turn, self._sha, view)
+        self._turn = (turn + 1) % len(self._buffers)
+        self.size += length
+        return at
 
     def flush(self) -> None:
         """Hand what was written to the OS, so another process can read it (no fsync)."""
@@ -100,11 +141,15 @@ class HashingWriter:
 
     def mark(self) -> tuple:
         """The writer's state now, for ``rewind``."""
+        if self._behind is not None:
+            self._behind.wait()
         return self.size, (self._sha.copy() if self._sha is not None else None)
 
     def rewind(self, mark: tuple) -> None:
         """Forget everything written since ``mark``: the file is truncated and the hash restored."""
         size, sha = mark
+        if self._behind is not None:
+            self._behind.wait()
         self._f.flush()
         self._f.truncate(size)
         self._f.seek(size)
@@ -117,9 +162,13 @@ class HashingWriter:
         if self.durable:
             os.fsync(self._f.fileno())
         self._f.close()
+        if self._behind is not None:
+            self._behind.close()
         return self._sha.hexdigest() if self._sha is not None else None
 
     def abort(self) -> None:
+        if self._behind is not None:
+            self._behind.close()
         self._f.close()
         if os.path.exists(self.path):
             os.remove(self.path)
