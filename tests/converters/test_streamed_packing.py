@@ -3,6 +3,7 @@
 import os
 import random
 import shutil
+import time
 
 import pytest
 
@@ -103,6 +104,15 @@ def test_speculation_is_kept_when_the_scene_fits_and_undone_when_it_does_not(tmp
     assert failed.writer is None and not any(n.startswith("v-") for n in os.listdir(out))
 
 
+class SlowBlendedMVS(BlendedMVSConverter):
+    """Frames that take a while to read, as real ones do: the main process is ready for each frame
+    before its worker finishes the scene (tiny fake frames would otherwise race it)."""
+
+    def read_frame(self, scene, ref):
+        time.sleep(0.02)
+        return super().read_frame(scene, ref)
+
+
 @pytest.fixture(scope="module")
 def raw(tmp_path_factory):
     root = str(tmp_path_factory.mktemp("raw"))
@@ -136,7 +146,7 @@ def test_two_workers_give_the_bytes_of_one(raw, tmp_path, monkeypatch, strict, s
 
     monkeypatch.setattr(packing.SpeculativeScene, "finish", spy)
     one = convert(BlendedMVSConverter, damaged, str(tmp_path / "w1"), workers=1, shard_bytes=shard_size, strict=strict)
-    two = convert(BlendedMVSConverter, damaged, str(tmp_path / "w2"), workers=2, shard_bytes=shard_size, strict=strict)
+    two = convert(SlowBlendedMVS, damaged, str(tmp_path / "w2"), workers=2, shard_bytes=shard_size, strict=strict)
     assert (one.failed, one.frames_damaged) == (two.failed, two.frames_damaged) == ((1, 0) if strict else (0, 1))
     assert shard_bytes(os.path.join(tmp_path, "w1", "blendedmvs")) == shard_bytes(os.path.join(tmp_path, "w2", "blendedmvs"))
     if shard_size > 20000:  # scenes fit in a shard: some are packed while being staged
