@@ -7,7 +7,8 @@ benchmark size (BlendedMVS: 768x576), and, in the same run, measures
 - the raw copy: every raw file of the tree written into one tar and fsynced (the floor any
   converter pays: reading and writing the bytes; one process, as a copy is);
 - the conversion with 1 worker and with ``--workers 2`` (the whole driver: convert, stage, pack,
-  hash, fsync, manifests; worker start-up included).
+  hash, fsync, manifests; worker start-up included), each in a fresh process as the command runs
+  it (the time of ``driver.run``; the interpreter's start-up and imports are not counted).
 
 Each is run ``--repeats`` times, interleaved so that load from other processes hits all of them
 alike; the median is reported. It prints frames per second and the ratios conversion / raw copy
@@ -25,11 +26,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import multiprocessing
 import os
 import platform
 import shutil
 import statistics
+import subprocess
 import sys
 import tarfile
 import tempfile
@@ -59,16 +62,33 @@ def raw_tar_copy(raw: str, dest: str) -> float:
     return t
 
 
+_ONE_RUN = """
+import json, sys, time
+from converters import driver
+from converters.registry import converter_class
+cls = converter_class(sys.argv[1])
+t0 = time.perf_counter()
+s = driver.run(cls(cls.config_class(root=sys.argv[2])), driver.RunOptions(
+    out=sys.argv[3], workers=int(sys.argv[4]), progress=False, depth_compression=sys.argv[5]))
+print(json.dumps({"seconds": time.perf_counter() - t0, "bytes": s.bytes, "failures": s.failures[:3]}))
+"""
+
+
 def convert(cls, raw: str, out: str, workers: int, depth_compression: str) -> float:
+    """Seconds of ``driver.run`` in a fresh process, as ``python -m converters.<name>`` runs it
+    (interpreter start-up and imports excluded, as the copy has none)."""
     shutil.rmtree(out, ignore_errors=True)
-    t0 = time.perf_counter()
-    summary = driver.run(cls(cls.config_class(root=raw)), driver.RunOptions(
-        out=out, workers=workers, progress=False, depth_compression=depth_compression))
-    t = time.perf_counter() - t0
-    if summary.failed or summary.frames_damaged:
-        raise RuntimeError(f"{cls.name}: conversion failed: {summary.failures[:3]}")
-    convert.bytes = summary.bytes
-    return t
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
+    done = subprocess.run([sys.executable, "-c", _ONE_RUN, cls.name, raw, out, str(workers), depth_compression],
+                          capture_output=True, text=True, env=env, cwd=root)
+    if done.returncode:
+        raise RuntimeError(f"{cls.name}: conversion crashed: {done.stderr[-500:]}")
+    r = json.loads(done.stdout.strip().splitlines()[-1])
+    if r["failures"]:
+        raise RuntimeError(f"{cls.name}: conversion failed: {r['failures']}")
+    convert.bytes = r["bytes"]
+    return r["seconds"]
 
 
 def _started(name: str) -> str:

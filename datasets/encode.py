@@ -83,18 +83,27 @@ def encode_frame(frame: fmt.Frame, *, dataset: str, scene: fmt.SceneRef, is_metr
         depth = np.asarray(frame.depth)
         if depth.shape != (height, width):
             _fail(frame, f"depth is {depth.shape[1]}x{depth.shape[0]} but image is {width}x{height}")
-        depth = np.asarray(depth, dtype=np.float32)  # no copy when already float32: np.where below copies
-        if not np.isfinite(depth).all():
+        depth = np.asarray(depth, dtype=np.float32)  # no copy when already float32: the clean-up below copies
+        # Two reductions find any NaN, infinity or negative value (min/max propagate NaN); the
+        # counts for the message only when there is one.
+        lo, hi = (depth.min(), depth.max()) if depth.size else (np.float32(0), np.float32(0))
+        if not (np.isfinite(lo) and np.isfinite(hi)):
             _fail(frame, f"depth has {int((~np.isfinite(depth)).sum())} non-finite values (map them to 0 = invalid)")
-        if (depth < 0).any():
+        if lo < 0:
             _fail(frame, f"depth has {int((depth < 0).sum())} negative values")
-        valid = depth > 0 if frame.valid is None else np.asarray(frame.valid, dtype=bool)
-        if valid.shape != depth.shape:
-            _fail(frame, f"valid mask shape {valid.shape} != depth shape {depth.shape}")
-        valid = valid & (depth > 0)
-        depth = np.where(valid, depth, np.float32(0))
+        if frame.valid is None:
+            # depth >= 0 here, so adding +0 is exactly "0 where not > 0" (it turns -0 into +0).
+            valid = None
+            depth = depth + np.float32(0)
+        else:
+            valid = np.asarray(frame.valid, dtype=bool)
+            if valid.shape != depth.shape:
+                _fail(frame, f"valid mask shape {valid.shape} != depth shape {depth.shape}")
+            valid = valid & (depth > 0)
+            depth = np.where(valid, depth, np.float32(0))
         depth_bytes = io.encode_exr_depth(depth, depth_compression)  # schema 3: validity is depth > 0
-        valid_bytes = io.encode_mask_png(valid) if schema == 2 else None
+        if schema == 2:
+            valid_bytes = io.encode_mask_png(depth > 0 if valid is None else valid)
 
     mask_members = []
     for name in sorted(frame.masks):

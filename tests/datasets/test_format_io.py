@@ -223,3 +223,41 @@ def test_parse_sample_reads_our_spans_and_rejects_damage():
     bad[10] ^= 1
     with pytest.raises(ValueError, match="corrupt tar span: .*checksum"):
         tarfiles.parse_sample(bytes(bad))
+
+
+def _encode_depth(depth, valid=None):
+    from datasets.encode import encode_frame
+    from datasets.format import Frame, SceneRef
+
+    h, w = depth.shape
+    f = Frame(name="a", image=np.zeros((h, w, 3), np.uint8), depth=depth, valid=valid, world_from_cam=np.eye(4),
+              K=np.array([[5.0, 0, w / 2], [0, 5, h / 2], [0, 0, 1]]))
+    _, members = encode_frame(f, dataset="d", scene=SceneRef("s"), is_metric=True, is_synthetic=False,
+                              converter_version="1")
+    return io.decode_exr(dict(members)[fmt.DEPTH_FIELD])
+
+
+@pytest.mark.parametrize("bad, message", [(np.nan, "1 non-finite"), (np.inf, "1 non-finite"),
+                                          (-np.inf, "1 non-finite"), (-0.5, "1 negative")])
+def test_bad_depth_values_are_refused_with_their_count(bad, message):
+    from datasets.encode import FrameError
+
+    depth = np.full((6, 8), 2.0, np.float32)
+    depth[3, 4] = bad
+    with pytest.raises(FrameError, match=message):
+        _encode_depth(depth)
+
+
+def test_stored_depth_is_the_input_with_invalid_pixels_zero():
+    rng = np.random.default_rng(3)
+    depth = rng.uniform(0.5, 9.0, (6, 8)).astype(np.float32)
+    depth[0, :3] = 0.0
+    depth[1, 1] = -0.0  # not negative: stored as +0, invalid
+    out = _encode_depth(depth)
+    assert out.tobytes() == np.where(depth > 0, depth, np.float32(0)).tobytes()
+    assert not np.signbit(out).any()
+    valid = np.ones((6, 8), bool)
+    valid[5, 7] = False  # a converter's own mask: those pixels are stored invalid too
+    out = _encode_depth(depth, valid)
+    expected = np.where(valid & (depth > 0), depth, np.float32(0))
+    assert out.tobytes() == expected.tobytes()
