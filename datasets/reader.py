@@ -133,6 +133,21 @@ def decode_fields(fields: dict[str, bytes], *, decode_image: bool = True,
     return FrameData(meta=meta, image=image, depth=depth, valid=valid, masks=masks)
 
 
+class PendingFields:
+    """Frames being read (``ShardDataset.submit_fields_many``); ``result()`` parses them."""
+
+    def __init__(self, spans: list[tuple[str, int, int]], keys: list[str], fetch):
+        self._spans, self._keys, self._fetch = spans, keys, fetch
+
+    def result(self) -> list[dict[str, bytes]]:
+        out = []
+        for (path, offset, length), key, data in zip(self._spans, self._keys, self._fetch()):
+            if len(data) != length:
+                raise ValueError(f"{path}: span at {offset}+{length} runs past the end of the file")
+            out.append(split_fields(tarfiles.parse_sample(data), key))
+        return out
+
+
 ROW_CACHE_SCENES = 1024
 
 
@@ -196,12 +211,27 @@ class ShardDataset:
         return split_fields(tarfiles.parse_sample(span), key)
 
     def read_fields_many(self, scene: str, frames: list[str]) -> list[dict[str, bytes]]:
-        """``read_fields`` of several frames; from a URL the ranged GETs run concurrently, so an
-        item of k views waits one round trip instead of k. Local folders read them in turn."""
-        if not storage.is_url(self.folder) or len(frames) < 2:
-            return [self.read_fields(scene, f) for f in frames]
-        return list(storage.thread_pool().map(lambda f: self.read_fields(scene, f), frames))
+        """``read_fields`` of several frames (see ``submit_fields_many``)."""
+        return self.submit_fields_many(scene, frames).result()
 
+    def submit_fields_many(self, scene: str, frames: list[str]) -> "PendingFields":
+        """Start reading several frames of a scene; ``.result()`` gives their {field: bytes} in order.
+
+        From a URL the ranged GETs start now and run concurrently on the storage threads, frames
+        close together in one shard sharing one GET (``storage.submit_ranges``), so an item of k
+        views waits about one round trip, and a caller can decode one item while the next one's
+        bytes arrive. Local folders read them when ``result()`` is called, one seek each.
+        """
+        rows = self.frame_rows(scene)
+        for frame in frames:
+            if frame not in rows:
+                raise KeyError(f"{self.folder}: scene {scene!r} has no frame {frame!r}")
+        key = self.manifest["scenes"][scene]["key"]
+        spans = [(os.path.join(self.folder, rows[f].shard), rows[f].offset, rows[f].length) for f in frames]
+        keys = [fmt.sample_key(key, rows[f].key) for f in frames]
+        if not storage.is_url(self.folder):
+            return PendingFields(spans, keys, lambda: [tarfiles.read_span(*s) for s in spans])
+        return PendingFields(spans, keys, storage.submit_ranges(spans).result)
     def read_frame(self, scene: str, frame: str, *, decode_image: bool = True) -> FrameData:
         return decode_fields(self.read_fields(scene, frame), decode_image=decode_image)
 

@@ -179,6 +179,77 @@ def isdir(path: str) -> bool:
     return bool(listdir(path))
 
 
+def coalesce(ranges: list[tuple[int, int]], max_gap: int, max_length: int | None = None) -> list[tuple[int, int, list[int]]]:
+    """Merge (offset, length) ranges of one object into fewer requests.
+
+    Ranges are sorted by offset; one starting at most ``max_gap`` bytes after the end of the
+    previous one (or overlapping it) joins its request, unless the request would grow past
+    ``max_length``. Returns [(offset, length, indices into ``ranges``)], each request once.
+    """
+    out: list[tuple[int, int, list[int]]] = []
+    for i in sorted(range(len(ranges)), key=lambda i: ranges[i][0]):
+        off, n = ranges[i]
+        if out:
+            start, length, members = out[-1]
+            end = max(start + length, off + n)
+            if off - (start + length) <= max_gap and (max_length is None or end - start <= max_length):
+                out[-1] = (start, end - start, members + [i])
+                continue
+        out.append((off, n, [i]))
+    return out
+
+
+def coalesce_gap() -> int:
+    """``MAPSHARDS_COALESCE_GAP``: bytes of gap between two wanted ranges of one object that one
+    GET reads through rather than making a second request (default 1 MiB; 0: only touching ranges)."""
+    return int(os.environ.get("MAPSHARDS_COALESCE_GAP", 1 << 20))
+
+
+class Pending:
+    """The bytes of several ranges of objects, being fetched on the storage threads; ``result()``
+    waits for them (and raises what a request raised, naming its URL)."""
+
+    def __init__(self, parts: list[tuple[concurrent.futures.Future | bytes, int, int]]):
+        self._parts = parts  # per wanted range: (request's bytes or future, start within it, length)
+
+    def result(self) -> list[bytes]:
+        out = []
+        for data, start, n in self._parts:
+            if isinstance(data, concurrent.futures.Future):
+                data = data.result()
+            out.append(data if start == 0 and len(data) == n else data[start:start + n])
+        return out
+
+
+def submit_ranges(requests: list[tuple[str, int, int]], max_gap: int | None = None) -> Pending:
+    """Start fetching (path, offset, length) ranges; a ``Pending`` gives them back in order.
+
+    For URLs, ranges of one object within ``max_gap`` bytes (``coalesce_gap()``) of each other
+    share one ranged GET, and the GETs run concurrently on the storage threads. Local paths are
+    read at once, each with its own seek and read, as ``read_range`` does. A range past the end of
+    its object comes back short, as from ``read_range``.
+    """
+    if not any(is_url(p) for p, _, _ in requests):
+        return Pending([(read_range(p, o, n), 0, n) for p, o, n in requests])
+    gap = coalesce_gap() if max_gap is None else max_gap
+    parts: list = [None] * len(requests)
+    by_path: dict[str, list[int]] = {}
+    for i, (p, _, _) in enumerate(requests):
+        by_path.setdefault(p, []).append(i)
+    for path, idx in by_path.items():
+        wanted = [requests[i][1:] for i in idx]
+        if not is_url(path):
+            for i, (o, n) in zip(idx, wanted):
+                parts[i] = (read_range(path, o, n), 0, n)
+            continue
+        for start, length, members in coalesce(wanted, gap, max_length=max(DEFAULT_CHUNK, gap)):
+            future = thread_pool().submit(read_range, path, start, length)
+            for m in members:
+                o, n = wanted[m]
+                parts[idx[m]] = (future, o - start, n)
+    return Pending(parts)
+
+
 _pools: dict[int, concurrent.futures.ThreadPoolExecutor] = {}
 
 

@@ -23,6 +23,7 @@ never duplicates.
 from __future__ import annotations
 
 import logging
+import os
 from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
 
@@ -263,19 +264,40 @@ class MultiViewDataset(torch.utils.data.Dataset):
     def __getitems__(self, indices: list) -> list[list[dict]]:
         """A whole batch for the DataLoader. ``DynamicBatchSampler`` batches (one resolution and view
         count) are written in place into one ``ViewBatch`` and come back as ``CollatedViews``, which
-        ``collate_views`` passes through: no stacking copy. Other index lists give a list of items."""
+        ``collate_views`` passes through: no stacking copy. Other index lists give a list of items.
+
+        The batch's view sets are drawn first, and from a URL the reads of the next
+        ``MAPSHARDS_PREFETCH_ITEMS`` items (default 8) are in flight while an item decodes: the
+        same samples as item by item, with the waiting overlapped."""
         shapes = {tuple(int(x) for x in i[1:3]) for i in indices if not np.isscalar(i)}
-        if not indices or len(shapes) != 1 or any(np.isscalar(i) for i in indices):
-            return [self._item(i) for i in indices]
-        res_index, k = shapes.pop()
-        batch = ViewBatch(len(indices), k, self.config.resolutions[res_index])
-        for i in indices:
-            batch.add(self._item(i, out=batch.slots()))
-        return CollatedViews(batch.views())
+        batch = None
+        if indices and len(shapes) == 1 and not any(np.isscalar(i) for i in indices):
+            res_index, k = shapes.pop()
+            batch = ViewBatch(len(indices), k, self.config.resolutions[res_index])
+        ahead = max(0, int(os.environ.get("MAPSHARDS_PREFETCH_ITEMS", "8")))
+        plans = [self._plan(i) for i in indices]
+        remote = [storage.is_url(self.sources[p.d].shards.folder) for p in plans]
+        for j in range(min(ahead, len(plans))):
+            if remote[j]:
+                self._submit(plans[j])
+        items = []
+        for j, plan in enumerate(plans):
+            if j + ahead < len(plans) and remote[j + ahead]:
+                self._submit(plans[j + ahead])
+            views = self._finish(plan, out=batch.slots() if batch is not None else None)
+            if batch is not None:
+                batch.add(views)
+            else:
+                items.append(views)
+        return CollatedViews(batch.views()) if batch is not None else items
 
     def _item(self, index, out: list[dict] | None = None) -> list[dict]:
-        cfg = self.config
+        return self._finish(self._plan(index), out)
+
+    def _plan(self, index) -> "_Plan":
+        """An item's generator, resolution, view count and first readable view set (drawn as ``_finish`` would)."""
         memory.keep_freed_memory_in_worker()  # freed batch memory reused (datasets.loader.memory)
+        cfg = self.config
         if np.isscalar(index):
             index, epoch = int(index), self.epoch
             rng = np.random.default_rng([cfg.seed, epoch, index])
@@ -285,29 +307,75 @@ class MultiViewDataset(torch.utils.data.Dataset):
             index, res_index, k, epoch = (int(x) for x in index)
             rng = np.random.default_rng([cfg.seed, epoch, index])
         d, scene_index = self.locate(index, epoch)
-        src = self.sources[d]
-        for attempt in range(cfg.max_scene_retries + 1):
-            scene = src.scenes[scene_index].name
-            names = src.choose_frames(scene, k, rng)
-            if names is not None:
-                target = cfg.resolutions[res_index]
-                try:
-                    samples = src.shards.read_fields_many(scene, names)
-                    return build_views(samples, target, rng, cfg, out=out)
-                except storage.StorageError:
-                    raise  # the store is unreachable (after retries): not a corrupt frame; fail naming the URL
-                except (ValueError, OSError) as exc:  # a corrupt frame costs one item's draw, not the run
-                    self.stats["corrupt"] += 1
-                    log.warning("%s: skipping scene %s for this item, a frame of %s failed to read or decode "
-                                "(%d so far on this worker): %s", src.name, scene, names, self.stats["corrupt"], exc)
-            else:
-                self.stats["scene_retries"] += 1
-                log.debug("%s: scene %s cannot give %d distinct connected views; drawing another scene "
-                          "(%d retries so far)", src.name, scene, k, self.stats["scene_retries"])
-            scene_index = int(rng.integers(len(src.scenes)))
-        raise RuntimeError(f"{src.name}: no scene gave {k} distinct connected views in "
+        plan = _Plan(rng=rng, d=d, k=k, target=cfg.resolutions[res_index], scene_index=scene_index)
+        self._choose(plan)
+        return plan
+
+    def _choose(self, plan: "_Plan") -> None:
+        """Draw scenes until one gives ``plan.k`` connected views (``plan.names``); another scene
+        after each that cannot. Raises RuntimeError when none does within the retries."""
+        cfg, src = self.config, self.sources[plan.d]
+        while plan.attempt <= cfg.max_scene_retries:
+            plan.scene = src.scenes[plan.scene_index].name
+            plan.names = src.choose_frames(plan.scene, plan.k, plan.rng)
+            if plan.names is not None:
+                return
+            self.stats["scene_retries"] += 1
+            log.debug("%s: scene %s cannot give %d distinct connected views; drawing another scene "
+                      "(%d retries so far)", src.name, plan.scene, plan.k, self.stats["scene_retries"])
+            self._next_scene(plan)
+        raise RuntimeError(f"{src.name}: no scene gave {plan.k} distinct connected views in "
                            f"{cfg.max_scene_retries + 1} tries that could be read (lower num_views or "
                            f"min_overlap; {self.stats['corrupt']} corrupt frames so far)")
+
+    def _next_scene(self, plan: "_Plan") -> None:
+        plan.scene_index = int(plan.rng.integers(len(self.sources[plan.d].scenes)))
+        plan.attempt += 1
+
+    def _submit(self, plan: "_Plan") -> None:
+        """Start reading the plan's frames (from a URL: the GETs go out now)."""
+        if plan.pending is None:
+            try:
+                plan.pending = self.sources[plan.d].shards.submit_fields_many(plan.scene, plan.names)
+            except KeyError as exc:  # a frame the rows do not list: raised by _finish, as a read would
+                plan.pending = exc
+
+    def _finish(self, plan: "_Plan", out: list[dict] | None = None) -> list[dict]:
+        """Read (or collect the prefetched read of) the plan's frames and build the views; a frame
+        that fails to read or decode costs one draw of another scene, as in ``_choose``."""
+        cfg, src = self.config, self.sources[plan.d]
+        while True:
+            try:
+                self._submit(plan)
+                if isinstance(plan.pending, Exception):
+                    raise plan.pending
+                samples = plan.pending.result()
+                return build_views(samples, plan.target, plan.rng, cfg, out=out)
+            except storage.StorageError:
+                raise  # the store is unreachable (after retries): not a corrupt frame; fail naming the URL
+            except (ValueError, OSError) as exc:  # a corrupt frame costs one item's draw, not the run
+                self.stats["corrupt"] += 1
+                log.warning("%s: skipping scene %s for this item, a frame of %s failed to read or decode "
+                            "(%d so far on this worker): %s", src.name, plan.scene, plan.names,
+                            self.stats["corrupt"], exc)
+            plan.pending = None
+            self._next_scene(plan)
+            self._choose(plan)
+
+
+@dataclass
+class _Plan:
+    """One item on its way: its generator and the view set drawn so far."""
+
+    rng: np.random.Generator
+    d: int
+    k: int
+    target: tuple[int, int]
+    scene_index: int
+    attempt: int = 0
+    scene: str = ""
+    names: list[str] | None = None
+    pending: object = None
 
 
 class DynamicBatchSampler(torch.utils.data.Sampler):
