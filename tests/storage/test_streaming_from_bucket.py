@@ -118,3 +118,87 @@ def test_server_gone_mid_stream_retries_then_fails_naming_the_url(dataset, tmp_p
     finally:
         server.stop()
         storage._clients.clear()
+
+
+def _batch_frames(views):
+    return [list(zip(v["scene"], v["frame"])) for v in views]
+
+
+def test_random_access_batches_prefetch_the_same_samples(dataset, remote, monkeypatch):
+    """A DynamicBatchSampler batch read with the next items' GETs in flight equals the same batch from
+    local files and the items one by one from the bucket."""
+    from datasets.loader.multiview import DynamicBatchSampler
+
+    cfg = LoaderConfig(split=None, resolutions=RES, num_views=(2, 3), min_overlap=0.5)
+    s3, local = MultiViewDataset([(remote, 40)], cfg), MultiViewDataset([(dataset, 40)], cfg)
+    monkeypatch.setenv("MAPSHARDS_PREFETCH_ITEMS", "3")
+    for batch in list(DynamicBatchSampler(40, cfg, images_per_batch=12))[:3]:
+        a, b = s3.__getitems__(batch), local.__getitems__(batch)
+        assert _batch_frames(a) == _batch_frames(b)
+        for va, vb in zip(a, b):
+            assert torch.equal(va["img"], vb["img"]) and torch.equal(va["depth_z"], vb["depth_z"])
+        one_by_one = [s3[i] for i in batch]
+        assert [[(v["scene"], v["frame"]) for v in item] for item in one_by_one] == \
+            [list(x) for x in zip(*_batch_frames(a))]
+
+
+def test_random_access_prefetch_skips_a_missing_shard_as_item_by_item(dataset, remote, monkeypatch):
+    from datasets.loader.multiview import DynamicBatchSampler
+
+    name = ShardDataset(remote).manifest["shards"][0]["name"]
+    storage.remove(storage.join(remote, name))
+    cfg = LoaderConfig(split=None, resolutions=RES, num_views=(2, 2), min_overlap=0.5)
+    batches = list(DynamicBatchSampler(40, cfg, images_per_batch=16))[:2]
+    got = {}
+    for ahead in ("0", "8"):
+        monkeypatch.setenv("MAPSHARDS_PREFETCH_ITEMS", ahead)
+        ds = MultiViewDataset([(remote, 40)], cfg)
+        got[ahead] = ([_batch_frames(ds.__getitems__(b)) for b in batches], ds.stats["corrupt"])
+    assert got["0"] == got["8"] and got["8"][1] > 0
+    assert not any(f.startswith(name) for b in got["8"][0] for v in b for _, f in v)
+
+
+def test_random_access_batch_fails_naming_the_url_when_the_server_is_gone(dataset, monkeypatch):
+    from datasets.loader.multiview import DynamicBatchSampler
+
+    server = S3Server().start()
+    try:
+        for k, v in server.env().items():
+            monkeypatch.setenv(k, v)
+        monkeypatch.setenv("MAPSHARDS_STORAGE_RETRIES", "2")
+        monkeypatch.setenv("MAPSHARDS_STORAGE_BACKOFF", "0.05")
+        storage._clients.clear()
+        url = server.make_bucket("gone-random") + "/ds"
+        upload_folder(dataset, url)
+        cfg = LoaderConfig(split=None, resolutions=RES, num_views=(2, 2), min_overlap=0.5)
+        ds = MultiViewDataset([(url, 40)], cfg)
+        batch = next(iter(DynamicBatchSampler(40, cfg, images_per_batch=8)))
+        src = ds.sources[0]
+        for scene in src.scenes:  # covisibility and frame rows in memory: only the frames' GETs are left
+            src.scores(scene.name), src.shards.frame_rows(scene.name)
+        server.stop()
+        with pytest.raises(storage.StorageError, match=r"s3://gone-random/ds/.*\.tar: GET bytes .* after 2 attempts"):
+            ds.__getitems__(batch)
+    finally:
+        server.stop()
+        storage._clients.clear()
+
+
+def test_random_access_batches_read_ahead_of_the_decoding(dataset, remote, monkeypatch):
+    """While a batch's first item decodes, the reads of the next MAPSHARDS_PREFETCH_ITEMS items are out."""
+    from datasets.loader import multiview
+    from datasets.loader.multiview import DynamicBatchSampler
+
+    cfg = LoaderConfig(split=None, resolutions=RES, num_views=(2, 2), min_overlap=0.5)
+    batch = next(iter(DynamicBatchSampler(40, cfg, images_per_batch=12)))
+    assert len(batch) == 6
+    build = multiview.build_views
+    for ahead, expected in (("3", 4), ("0", 1)):
+        monkeypatch.setenv("MAPSHARDS_PREFETCH_ITEMS", ahead)
+        ds = MultiViewDataset([(remote, 40)], cfg)
+        submitted, at_build = [], []
+        submit = ds.sources[0].shards.submit_fields_many
+        monkeypatch.setattr(ds.sources[0].shards, "submit_fields_many", lambda *a: submitted.append(a) or submit(*a))
+        monkeypatch.setattr(multiview, "build_views", lambda *a, **k: at_build.append(len(submitted)) or build(*a, **k))
+        ds.__getitems__(batch)
+        assert at_build[0] == expected and len(submitted) == len(batch)
