@@ -386,7 +386,8 @@ def compare_s3(args) -> None:
     for line in lines:
         print(line)
     print("  ratio = views per wall second from the bucket / from local files (median of rounds); target >= 0.9; "
-          "server CPU = the server process's user+system CPU per view (per GET for the probe)")
+          "CPU ms/view: user+system CPU per view of the loader's processes "
+          "(this one and its DataLoader workers) on the bucket (on local files) and of the server process")
 
 
 def run_server_rows(args, name, server, folder, url, cfg, item_rounds, batch_rounds, workers, gets,
@@ -420,17 +421,25 @@ def run_server_rows(args, name, server, folder, url, cfg, item_rounds, batch_rou
         d[0]  # warm up: imports, manifest, covisibility
     results = {}  # row -> list of (local s, s3 s, views, server CPU s, GETs)
 
+    def client_cpu(row, k):
+        """CPU seconds of this process and, for a DataLoader row, of its workers (``/proc``)."""
+        cpu = time.process_time()
+        if row.startswith("workers"):
+            it = loaders[(int(row[len("workers"):]), k)][1]._iterator
+            cpu += sum(proc_cpu(w.pid) for w in it._workers)
+        return cpu
+
     def pair(row, r, fn):
-        t, views = {}, 0
+        t, cl, views = {}, {}, 0
         for k in (("local", "s3") if r % 2 else ("s3", "local")):
             if k == "s3":
                 c, g = proc_cpu(pid), gets[0]
-            t0 = time.perf_counter()
+            c0, t0 = client_cpu(row, k), time.perf_counter()
             views = fn(k)
-            t[k] = time.perf_counter() - t0
+            t[k], cl[k] = time.perf_counter() - t0, client_cpu(row, k) - c0
             if k == "s3":
                 c, g = proc_cpu(pid) - c, gets[0] - g
-        results.setdefault(row, []).append((t["local"], t["s3"], views, c, g))
+        results.setdefault(row, []).append((t["local"], t["s3"], views, c, g, cl["local"], cl["s3"]))
 
     def items(k, r):
         return sum(len(random[k][i]) for i in item_rounds[r])
@@ -478,15 +487,16 @@ def run_server_rows(args, name, server, folder, url, cfg, item_rounds, batch_rou
         res = results.get(row)
         if not res:
             continue
-        ratios = sorted(lo / s3 for lo, s3, _, _, _ in res)
-        views = sum(v for _, _, v, _, _ in res)
+        ratios = sorted(x[0] / x[1] for x in res)
+        views = sum(x[2] for x in res)
         s3_time, local_time = sum(x[1] for x in res), sum(x[0] for x in res)
         server = sum(x[3] for x in res) / views * 1e3
+        cl_local, cl_s3 = (sum(x[i] for x in res) / views * 1e3 for i in (5, 6))
         n_gets = sum(x[4] for x in res)
         gets_txt = f", {n_gets / views:.2f} GETs/view" if n_gets and not row.startswith("workers") else ""
-        out.append(f"    {labels[row]:48s} {float(np.median(ratios)):.2f}x  rounds {ratios[0]:.2f}..{ratios[-1]:.2f}  "
-                   f"s3 {views / s3_time:6.1f} views/s, local {views / local_time:6.1f}; server CPU "
-                   f"{server:5.1f} ms/view{gets_txt}")
+        out.append(f"    {labels[row]:46s} {float(np.median(ratios)):.2f}x  rounds {ratios[0]:.2f}..{ratios[-1]:.2f}  "
+                   f"views/s s3 {views / s3_time:5.1f} local {views / local_time:5.1f}; CPU ms/view: loader "
+                   f"{cl_s3:4.1f} (local {cl_local:4.1f}), server {server:4.1f}{gets_txt}")
     for _, dl in loaders.values():
         del dl
     return out
