@@ -3,10 +3,16 @@
     python benchmarks/loader_throughput.py [--width 768 --height 576 --scenes 2 --frames 24 --rounds 5]
     python benchmarks/loader_throughput.py --source s3   # from a loopback S3 server against local files
 
-``--source s3`` starts moto's S3 server (``moto_server``, the test suite's) on a loopback port,
-uploads the same shards, and times both loaders on the bucket against the same loaders on the
-local files, item for item and batch for batch, back to back in alternating order, in wall time
-(what object storage costs is waiting). It prints bucket / local throughput.
+``--source s3`` starts each server of ``--servers`` in turn on a loopback port -- moto's
+``moto_server`` as the tests run it, the same with every object kept in memory
+(``MOTO_S3_DEFAULT_KEY_BUFFER_SIZE``), and SeaweedFS's ``weed server -s3`` when installed --
+uploads the same shards, and times the loaders on the bucket against the same loaders on the local
+files, back to back in alternating order, in wall time (what object storage costs is waiting):
+items one by one, ``DynamicBatchSampler`` batches in process (``__getitems__``, reads prefetched),
+the same batches through persistent DataLoader workers (``--workers``, more than the cores on
+purpose), and the streaming loader. It prints bucket / local throughput, the CPU per view of the
+loader's processes and of the server (the server shares this machine's cores), and per server the
+cost of one ranged GET and of reading one shard through.
 
 Builds a fake BlendedMVS tree at native BlendedMVS size, converts it, writes a banded covisibility
 matrix, then times in one process (one worker, one thread):
