@@ -8,7 +8,8 @@ How a run works, for part I of N (default 0 of 1):
 2. Each scene is converted in a worker process into a *staging* tar under
    ``<out>/<dataset>/.staging-pIIIofNNN/`` (temporary name, then rename; a JSON file written last
    marks it complete). A scene that fails is recorded with the file and the reason.
-3. The main process packs staged scenes, in scene order, into shards
+3. The main process packs staged scenes, in scene order (a scene's frames while its worker is still
+   converting the rest of it, see ``packing.SpeculativeScene``), into shards
    ``<dataset>-pIIIofNNN-KKKKKK.tar`` of about ``--shard-size`` bytes by copying their tar bytes
    verbatim. A scene starts a new shard when it would not fit in the current one but fits in an
    empty one; a scene larger than a shard continues in the next shard, so a scene's frames are
@@ -27,7 +28,8 @@ own tar, in a worker), ``packing`` (staged scenes into shards, the resume prefix
 
 Resume and determinism: packing is a pure function of the ordered list of converted scenes, so a
 re-run keeps the closed shards that are still a prefix of what a fresh run would write, repacks
-the rest (salvaging already-converted scenes from their shards, not re-converting them) and gives
+the rest (salvaging already-converted scenes from their shards, not re-converting them; scenes
+packed into a shard a killed run left open come back through the staging journal) and gives
 byte-identical shards. Changing an option that changes bytes (converter version, --max-side,
 --jpeg-quality, --shard-size) discards the part's previous output.
 """
@@ -214,6 +216,8 @@ class PartRun:
         self.scenes = self._part_scenes()
         remove_other_partitionings(self.out_dir, self.name, self.opts.of)
         os.makedirs(self.staging.path, exist_ok=True)
+        previous = self.manifest.read_previous()
+        self.staging.salvage_journal(self.out_dir, self.scenes, set(previous["scenes"]) if previous else set())
         for stale in glob.glob(os.path.join(self.out_dir, f"{self.prefix}-*.tar.tmp")) + \
                 glob.glob(os.path.join(self.staging.path, "*.tmp-*")):
             os.remove(stale)
@@ -338,7 +342,7 @@ class PartRun:
         if "ok" in result:
             info = self.staging.load(scene)
             speculative.finish(self.staging.paths(scene)[0], info["entry"], info["bytes"])
-            self._committed_to_packer(scene, info["entry"])
+            self._committed_to_packer(scene, info["entry"], packer)
         else:
             speculative.finish(None, None)
         return result
@@ -348,11 +352,15 @@ class PartRun:
             return
         info = self.staging.load(scene)
         packer.add_scene(scene.name, self.staging.paths(scene)[0], info["entry"], info["bytes"])
-        self._committed_to_packer(scene, info["entry"])
+        self._committed_to_packer(scene, info["entry"], packer)
 
-    def _committed_to_packer(self, scene: SceneRef, entry: dict) -> None:
+    def _committed_to_packer(self, scene: SceneRef, entry: dict, packer: Packer) -> None:
+        """The scene is in the shards: journal it and drop its staged files (``StagingDir.write_journal``)."""
         manifest, failures = self.manifest, self.manifest.failures
-        manifest.packed(scene.name, entry, on_commit=lambda s=scene: self.staging.remove(s))
+        manifest.packed(scene.name, entry)
+        packer.flush()
+        self.staging.write_journal(manifest.pending_entries())
+        self.staging.remove(scene)
         failures.pop(scene.name, None)
         if entry.get("damaged"):
             failures[scene.name] = [dict(scene=scene.name, **d, kind="damaged") for d in entry["damaged"]]

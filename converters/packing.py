@@ -63,6 +63,11 @@ class Packer:
                     raise ValueError(f"{tar_path}: staged scene truncated") from None
                 self.samples += 1
 
+    def flush(self) -> None:
+        """Hand the open shard's bytes to the OS (a restart after a kill reads them back)."""
+        if self.writer is not None:
+            self.writer.flush()
+
     def snapshot(self) -> tuple:
         return (self.writer, self.writer.mark() if self.writer else None, self.samples, list(self.scenes_in_shard))
 

@@ -38,7 +38,7 @@ class PartManifest:
         self.failures: dict[str, list[dict]] = {}
         self.skipped_scenes: dict[str, dict] = {}
         """Scenes left out as known holes of the release: scene -> {scene, file, reason}."""
-        self._pending: list[tuple[str, dict, callable]] = []
+        self._pending: list[tuple[str, dict]] = []
 
     def read_previous(self) -> dict | None:
         return mf.read_json(self.path) if os.path.exists(self.path) else None
@@ -59,28 +59,31 @@ class PartManifest:
         mf.write_json_atomic(os.path.join(self.out_dir, f"failures-part-{self.part:03d}-of-{self.of:03d}.json"),
                              flat_failures(self.failures), indent=1)
 
-    def packed(self, scene_name: str, entry: dict, on_commit) -> None:
+    def packed(self, scene_name: str, entry: dict) -> None:
         """A scene's frames went to the packer; it is committed once all its shards are closed."""
-        self._pending.append((scene_name, entry, on_commit))
+        self._pending.append((scene_name, entry))
 
     def shard_closed(self, record: dict) -> None:
         self.shards.append(record)
         closed = {s["name"] for s in self.shards}
         still = []
-        for sc, entry, on_commit in self._pending:
+        for sc, entry in self._pending:
             if all(r[2] in closed for r in entry["frames"]):
                 rows_file = mf.write_frame_rows(self.out_dir, entry["key"], entry["frames"])
                 summary = {k: v for k, v in entry.items() if k not in ("frames", "frame_columns")}
                 self.scenes[sc] = dict(summary, frames_file=rows_file)
-                on_commit()
             else:
-                still.append((sc, entry, on_commit))
+                still.append((sc, entry))
         self._pending = still
         self.write(complete=False)
 
+    def pending_entries(self) -> dict[str, dict]:
+        """Packed scenes not committed yet (a shard of theirs is still open): name -> entry with rows."""
+        return dict(self._pending)
+
     @property
     def pending_frames(self) -> int:
-        return sum(e["frame_count"] for _, e, _ in self._pending)
+        return sum(e["frame_count"] for _, e in self._pending)
 
     @property
     def all_committed(self) -> bool:

@@ -89,14 +89,60 @@ class StagingDir:
 
     def salvage(self, out_dir: str, scene: SceneRef, entry: dict) -> None:
         """Copy a committed scene's frames out of its shards back into a staging tar (no re-conversion)."""
+        self._copy_back(scene, entry, lambda shard: os.path.join(out_dir, shard))
+
+    def _copy_back(self, scene: SceneRef, entry: dict, shard_path) -> None:
         tar_path, _ = self.paths(scene)
         writer = tarfiles.HashingWriter(tar_path + ".tmp-salvage", hashing=False, durable=False)
         rows = []
-        for name, key, shard, offset, length in entry["frames"]:
-            data = tarfiles.read_span(os.path.join(out_dir, shard), offset, length)
-            rows.append([name, key, None, writer.write(data), length])
+        try:
+            for name, key, shard, offset, length in entry["frames"]:
+                data = tarfiles.read_span(shard_path(shard), offset, length)
+                if next(iter(tarfiles.parse_sample(data)), "").split(".", 1)[0] != fmt.sample_key(scene.key, key):
+                    raise ValueError(f"{shard}: the span at {offset} is not frame {name!r} of {scene.name}")
+                rows.append([name, key, None, writer.write(data), length])
+        except Exception:
+            writer.abort()
+            raise
         writer.close()
         self.commit(scene, writer.path, dict(entry, frames=rows), writer.size)
+
+    # A scene's staged files are removed as soon as it is packed (so its megabytes are not written
+    # back to disk twice), which leaves the scenes packed into shards that are not all closed yet
+    # only in those shards. The journal lists them, with their rows, for a restart to copy back.
+    JOURNAL = "packed.json"
+
+    def write_journal(self, packed: dict[str, dict]) -> None:
+        """Scenes packed but not committed: {scene name: entry with rows into the shards}."""
+        _write_json_cache(os.path.join(self.path, self.JOURNAL), {"fingerprint": self.fingerprint, "scenes": packed})
+
+    def salvage_journal(self, out_dir: str, scenes: list[SceneRef], committed: set[str]) -> list[str]:
+        """Copy the journal's scenes back into staging from the shards a killed run left, closed or
+        not (``.tar.tmp``); returns the scenes copied. A scene that cannot be copied whole (its
+        frames never reached the disk) is left to convert again. The journal is then removed."""
+        path = os.path.join(self.path, self.JOURNAL)
+        try:
+            journal = mf.read_json(path)
+        except (OSError, ValueError):
+            return []
+        by_name = {s.name: s for s in scenes}
+        done = []
+        if journal.get("fingerprint") == self.fingerprint:
+            for name, entry in sorted(journal.get("scenes", {}).items()):
+                scene = by_name.get(name)
+                if scene is None or name in committed or self.load(scene):
+                    continue
+
+                def shard_path(shard):
+                    final = os.path.join(out_dir, shard)
+                    return final if os.path.exists(final) else final + ".tmp"
+                try:
+                    self._copy_back(scene, entry, shard_path)
+                    done.append(name)
+                except (OSError, ValueError):
+                    pass
+        os.remove(path)
+        return done
 
 
 def failure_record(scene: SceneRef, file, reason: str, frame: str | None = None) -> dict:

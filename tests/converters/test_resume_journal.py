@@ -1,0 +1,85 @@
+"""Staged scenes are dropped once packed; a restart copies the packed-but-uncommitted ones back from the shards."""
+
+import glob
+import json
+import os
+
+import pytest
+
+from converters import driver
+from converters.blendedmvs import BlendedMVSConverter
+from fakes import blendedmvs as fake
+from tests.converters.harness import convert, shard_bytes
+
+
+@pytest.fixture(scope="module")
+def raw(tmp_path_factory):
+    root = str(tmp_path_factory.mktemp("raw"))
+    fake.write(root, n_scenes=5, n_frames=3, width=48, height=36)
+    return root
+
+
+def _crash_after(root, out, scenes, monkeypatch, **opts):
+    monkeypatch.setenv(driver.CRASH_ENV, str(scenes))
+    with pytest.raises(driver.SimulatedCrash):
+        convert(BlendedMVSConverter, root, out, **opts)
+    monkeypatch.delenv(driver.CRASH_ENV)
+
+
+def _counting_reads(monkeypatch) -> list:
+    reads = []
+    read_frame = BlendedMVSConverter.read_frame
+
+    def counted(self, scene, ref):
+        reads.append(scene.name)
+        return read_frame(self, scene, ref)
+
+    monkeypatch.setattr(BlendedMVSConverter, "read_frame", counted)
+    return reads
+
+
+def test_packed_scenes_are_copied_back_not_converted_again(raw, tmp_path, monkeypatch):
+    out = str(tmp_path / "out")
+    folder = os.path.join(out, "blendedmvs")
+    _crash_after(raw, out, 2, monkeypatch)
+    staging = glob.glob(os.path.join(folder, ".staging-*"))[0]
+    journal = json.load(open(os.path.join(staging, "packed.json")))
+    assert len(journal["scenes"]) == 2  # both in the one shard that was still open
+    assert not glob.glob(os.path.join(staging, "*.tar")), "a packed scene's staged tar is removed"
+    assert glob.glob(os.path.join(folder, "*.tar.tmp"))
+    reads = _counting_reads(monkeypatch)
+    s = convert(BlendedMVSConverter, raw, out)
+    assert s.exit_code == 0 and s.converted == 3
+    assert not set(reads) & set(journal["scenes"]), "a scene copied back from the shard was converted again"
+    fresh = str(tmp_path / "fresh")
+    convert(BlendedMVSConverter, raw, fresh)
+    assert shard_bytes(folder) == shard_bytes(os.path.join(fresh, "blendedmvs"))
+
+
+def test_a_shard_cut_short_by_the_crash_costs_a_conversion_not_the_bytes(raw, tmp_path, monkeypatch):
+    out = str(tmp_path / "out")
+    folder = os.path.join(out, "blendedmvs")
+    _crash_after(raw, out, 2, monkeypatch)
+    (tmp,) = glob.glob(os.path.join(folder, "*.tar.tmp"))
+    with open(tmp, "r+b") as f:  # the second scene's frames never reached the disk
+        f.truncate(os.path.getsize(tmp) - 1000)
+    reads = _counting_reads(monkeypatch)
+    s = convert(BlendedMVSConverter, raw, out)
+    assert s.exit_code == 0
+    assert len(set(reads)) == 4  # the cut scene and the three never packed
+    fresh = str(tmp_path / "fresh")
+    convert(BlendedMVSConverter, raw, fresh)
+    assert shard_bytes(folder) == shard_bytes(os.path.join(fresh, "blendedmvs"))
+
+
+def test_a_scene_spanning_a_closed_and_an_open_shard_is_copied_back_whole(raw, tmp_path, monkeypatch):
+    out = str(tmp_path / "out")
+    folder = os.path.join(out, "blendedmvs")
+    _crash_after(raw, out, 2, monkeypatch, shard_bytes=12000)  # about one frame a shard
+    reads = _counting_reads(monkeypatch)
+    s = convert(BlendedMVSConverter, raw, out, shard_bytes=12000)
+    assert s.exit_code == 0
+    assert len(set(reads)) == 3  # only the three scenes never packed
+    fresh = str(tmp_path / "fresh")
+    convert(BlendedMVSConverter, raw, fresh, shard_bytes=12000)
+    assert shard_bytes(folder) == shard_bytes(os.path.join(fresh, "blendedmvs"))
