@@ -38,6 +38,12 @@ def _counting_reads(monkeypatch) -> list:
     return reads
 
 
+def _assert_same_as_fresh(raw, folder, tmp_path, **opts):
+    fresh = str(tmp_path / "fresh")
+    convert(BlendedMVSConverter, raw, fresh, **opts)
+    assert shard_bytes(folder) == shard_bytes(os.path.join(fresh, "blendedmvs"))
+
+
 def test_packed_scenes_are_copied_back_not_converted_again(raw, tmp_path, monkeypatch):
     out = str(tmp_path / "out")
     folder = os.path.join(out, "blendedmvs")
@@ -51,9 +57,7 @@ def test_packed_scenes_are_copied_back_not_converted_again(raw, tmp_path, monkey
     s = convert(BlendedMVSConverter, raw, out)
     assert s.exit_code == 0 and s.converted == 3
     assert not set(reads) & set(journal["scenes"]), "a scene copied back from the shard was converted again"
-    fresh = str(tmp_path / "fresh")
-    convert(BlendedMVSConverter, raw, fresh)
-    assert shard_bytes(folder) == shard_bytes(os.path.join(fresh, "blendedmvs"))
+    _assert_same_as_fresh(raw, folder, tmp_path)
 
 
 def test_a_shard_cut_short_by_the_crash_costs_a_conversion_not_the_bytes(raw, tmp_path, monkeypatch):
@@ -67,9 +71,7 @@ def test_a_shard_cut_short_by_the_crash_costs_a_conversion_not_the_bytes(raw, tm
     s = convert(BlendedMVSConverter, raw, out)
     assert s.exit_code == 0
     assert len(set(reads)) == 4  # the cut scene and the three never packed
-    fresh = str(tmp_path / "fresh")
-    convert(BlendedMVSConverter, raw, fresh)
-    assert shard_bytes(folder) == shard_bytes(os.path.join(fresh, "blendedmvs"))
+    _assert_same_as_fresh(raw, folder, tmp_path)
 
 
 def test_a_scene_spanning_a_closed_and_an_open_shard_is_copied_back_whole(raw, tmp_path, monkeypatch):
@@ -80,6 +82,4 @@ def test_a_scene_spanning_a_closed_and_an_open_shard_is_copied_back_whole(raw, t
     s = convert(BlendedMVSConverter, raw, out, shard_bytes=12000)
     assert s.exit_code == 0
     assert len(set(reads)) == 3  # only the three scenes never packed
-    fresh = str(tmp_path / "fresh")
-    convert(BlendedMVSConverter, raw, fresh, shard_bytes=12000)
-    assert shard_bytes(folder) == shard_bytes(os.path.join(fresh, "blendedmvs"))
+    _assert_same_as_fresh(raw, folder, tmp_path, shard_bytes=12000)

@@ -1,6 +1,7 @@
 """Both loaders reading from a real S3 server: the same samples as from local disk, ranks and workers
 on disjoint shards, and the faults (404, truncated object, the server going away)."""
 
+import contextlib
 import os
 
 import pytest
@@ -95,17 +96,27 @@ def test_a_truncated_object_is_caught_by_the_tar_reader(dataset, remote):
     assert _batches(ds, workers=0) and ds.stats["corrupt"] == 1
 
 
-def test_server_gone_mid_stream_retries_then_fails_naming_the_url(dataset, tmp_path, monkeypatch):
-    """A second server of our own, stopped after the first batch: the read retries, then raises."""
+@contextlib.contextmanager
+def _server_to_lose(monkeypatch, retries: int):
+    """A second S3 server of the test's own (the shared one stays up), with quick retries."""
     server = S3Server().start()
     try:
         for k, v in server.env().items():
             monkeypatch.setenv(k, v)
-        monkeypatch.setenv("MAPSHARDS_STORAGE_RETRIES", "3")
+        monkeypatch.setenv("MAPSHARDS_STORAGE_RETRIES", str(retries))
         monkeypatch.setenv("MAPSHARDS_STORAGE_BACKOFF", "0.05")
+        storage._clients.clear()
+        yield server
+    finally:
+        server.stop()
+        storage._clients.clear()
+
+
+def test_server_gone_mid_stream_retries_then_fails_naming_the_url(dataset, tmp_path, monkeypatch):
+    """A second server of our own, stopped after the first batch: the read retries, then raises."""
+    with _server_to_lose(monkeypatch, retries=3) as server:
         monkeypatch.setenv("MAPSHARDS_READ_CHUNK", "4096")  # many small ranged GETs per shard
         monkeypatch.setenv("MAPSHARDS_READ_AHEAD", "1")
-        storage._clients.clear()
         url = server.make_bucket("gone") + "/ds"
         upload_folder(dataset, url)
         ds = StreamingMultiView([StreamSource.from_folder(url)], _config(), images_per_batch=6, sets_per_visit=2)
@@ -115,9 +126,6 @@ def test_server_gone_mid_stream_retries_then_fails_naming_the_url(dataset, tmp_p
         with pytest.raises(storage.StorageError, match=r"s3://gone/ds/.*\.tar.*after 3 attempts"):
             for _ in it:
                 pass
-    finally:
-        server.stop()
-        storage._clients.clear()
 
 
 def _batch_frames(views):
@@ -161,13 +169,7 @@ def test_random_access_prefetch_skips_a_missing_shard_as_item_by_item(dataset, r
 def test_random_access_batch_fails_naming_the_url_when_the_server_is_gone(dataset, monkeypatch):
     from datasets.loader.multiview import DynamicBatchSampler
 
-    server = S3Server().start()
-    try:
-        for k, v in server.env().items():
-            monkeypatch.setenv(k, v)
-        monkeypatch.setenv("MAPSHARDS_STORAGE_RETRIES", "2")
-        monkeypatch.setenv("MAPSHARDS_STORAGE_BACKOFF", "0.05")
-        storage._clients.clear()
+    with _server_to_lose(monkeypatch, retries=2) as server:
         url = server.make_bucket("gone-random") + "/ds"
         upload_folder(dataset, url)
         cfg = LoaderConfig(split=None, resolutions=RES, num_views=(2, 2), min_overlap=0.5)
@@ -179,9 +181,6 @@ def test_random_access_batch_fails_naming_the_url_when_the_server_is_gone(datase
         server.stop()
         with pytest.raises(storage.StorageError, match=r"s3://gone-random/ds/.*\.tar: GET bytes .* after 2 attempts"):
             ds.__getitems__(batch)
-    finally:
-        server.stop()
-        storage._clients.clear()
 
 
 def test_random_access_batches_read_ahead_of_the_decoding(dataset, remote, monkeypatch):
