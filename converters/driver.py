@@ -359,7 +359,11 @@ class PartRun:
         manifest, failures = self.manifest, self.manifest.failures
         manifest.packed(scene.name, entry)
         packer.flush()
-        self.staging.write_journal(manifest.pending_entries())
+        if len(manifest.shards) != self._journal_shards:  # a shard closed: its scenes are committed
+            self.staging.reset_journal(manifest.pending_entries())
+            self._journal_shards = len(manifest.shards)
+        else:
+            self.staging.append_journal(scene.name, entry)
         self.staging.remove(scene)
         failures.pop(scene.name, None)
         if entry.get("damaged"):
@@ -386,6 +390,8 @@ class PartRun:
     def _convert_and_pack(self, todo: list[SceneRef], attempt: set[str], next_shard: int) -> None:
         manifest = self.manifest
         packer = Packer(self.out_dir, self.prefix, self.opts.shard_bytes, next_shard, manifest.shard_closed)
+        self.staging.reset_journal({})
+        self._journal_shards = len(manifest.shards)
         jobs = [s for s in todo if s.name in attempt]
         with contextlib.ExitStack() as stack:
             pool = None

@@ -109,38 +109,69 @@ class StagingDir:
 
     # A scene's staged files are removed as soon as it is packed (so its megabytes are not written
     # back to disk twice), which leaves the scenes packed into shards that are not all closed yet
-    # only in those shards. The journal lists them, with their rows, for a restart to copy back.
-    JOURNAL = "packed.json"
+    # only in those shards. The journal lists them, with their rows, for a restart to copy back:
+    # JSON lines, the options fingerprint first, then one line per packed scene, appended (a
+    # rewrite per scene would cost the square of the scenes in a shard); it is rewritten with only
+    # the scenes still pending when a shard closes, so it never holds much more than a shard's scenes.
+    JOURNAL = "packed.jsonl"
 
-    def write_journal(self, packed: dict[str, dict]) -> None:
-        """Scenes packed but not committed: {scene name: entry with rows into the shards}."""
-        _write_json_cache(os.path.join(self.path, self.JOURNAL), {"fingerprint": self.fingerprint, "scenes": packed})
+    def reset_journal(self, pending: dict[str, dict]) -> None:
+        """Start the journal again with the scenes packed but not committed: {name: entry with rows}."""
+        path = os.path.join(self.path, self.JOURNAL)
+        tmp = f"{path}.tmp-{os.getpid()}"
+        with open(tmp, "w") as f:
+            f.write(json.dumps({"fingerprint": self.fingerprint}, separators=(",", ":")) + "\n")
+            for name, entry in pending.items():
+                f.write(json.dumps({"scene": name, "entry": entry}, separators=(",", ":")) + "\n")
+        os.replace(tmp, path)
+
+    def append_journal(self, name: str, entry: dict) -> None:
+        with open(os.path.join(self.path, self.JOURNAL), "a") as f:
+            f.write(json.dumps({"scene": name, "entry": entry}, separators=(",", ":")) + "\n")
+
+    def _read_journal(self, path: str) -> dict[str, dict]:
+        """The journal's scenes if it was written with these options; a line cut by a kill is ignored."""
+        try:
+            with open(path) as f:
+                lines = f.read().split("\n")
+        except OSError:
+            return {}
+        try:
+            if json.loads(lines[0]).get("fingerprint") != self.fingerprint:
+                return {}
+        except ValueError:
+            return {}
+        scenes = {}
+        for line in lines[1:]:
+            try:
+                rec = json.loads(line)
+                scenes[rec["scene"]] = rec["entry"]
+            except (ValueError, KeyError, TypeError):
+                continue
+        return scenes
 
     def salvage_journal(self, out_dir: str, scenes: list[SceneRef], committed: set[str]) -> list[str]:
         """Copy the journal's scenes back into staging from the shards a killed run left, closed or
         not (``.tar.tmp``); returns the scenes copied. A scene that cannot be copied whole (its
         frames never reached the disk) is left to convert again. The journal is then removed."""
         path = os.path.join(self.path, self.JOURNAL)
-        try:
-            journal = mf.read_json(path)
-        except (OSError, ValueError):
+        if not os.path.exists(path):
             return []
         by_name = {s.name: s for s in scenes}
         done = []
-        if journal.get("fingerprint") == self.fingerprint:
-            for name, entry in sorted(journal.get("scenes", {}).items()):
-                scene = by_name.get(name)
-                if scene is None or name in committed or self.load(scene):
-                    continue
 
-                def shard_path(shard):
-                    final = os.path.join(out_dir, shard)
-                    return final if os.path.exists(final) else final + ".tmp"
-                try:
-                    self._copy_back(scene, entry, shard_path)
-                    done.append(name)
-                except (OSError, ValueError):
-                    pass
+        def shard_path(shard):
+            final = os.path.join(out_dir, shard)
+            return final if os.path.exists(final) else final + ".tmp"
+        for name, entry in sorted(self._read_journal(path).items()):
+            scene = by_name.get(name)
+            if scene is None or name in committed or self.load(scene):
+                continue
+            try:
+                self._copy_back(scene, entry, shard_path)
+                done.append(name)
+            except (OSError, ValueError):
+                pass  # not all of it reached the disk: converted again
         os.remove(path)
         return done
 

@@ -49,7 +49,9 @@ def test_packed_scenes_are_copied_back_not_converted_again(raw, tmp_path, monkey
     folder = os.path.join(out, "blendedmvs")
     _crash_after(raw, out, 2, monkeypatch)
     staging = glob.glob(os.path.join(folder, ".staging-*"))[0]
-    journal = json.load(open(os.path.join(staging, "packed.json")))
+    lines = [json.loads(x) for x in open(os.path.join(staging, "packed.jsonl")).read().splitlines()]
+    journal = {"scenes": {x["scene"]: x["entry"] for x in lines[1:]}}
+    assert "fingerprint" in lines[0]
     assert len(journal["scenes"]) == 2  # both in the one shard that was still open
     assert not glob.glob(os.path.join(staging, "*.tar")), "a packed scene's staged tar is removed"
     assert glob.glob(os.path.join(folder, "*.tar.tmp"))
@@ -83,3 +85,33 @@ def test_a_scene_spanning_a_closed_and_an_open_shard_is_copied_back_whole(raw, t
     assert s.exit_code == 0
     assert len(set(reads)) == 3  # only the three scenes never packed
     _assert_same_as_fresh(raw, folder, tmp_path, shard_bytes=12000)
+
+
+def _journal(folder):
+    (staging,) = glob.glob(os.path.join(folder, ".staging-*"))
+    return os.path.join(staging, "packed.jsonl")
+
+
+def test_the_journal_holds_only_scenes_not_yet_committed(raw, tmp_path, monkeypatch):
+    out = str(tmp_path / "out")
+    folder = os.path.join(out, "blendedmvs")
+    _crash_after(raw, out, 4, monkeypatch, shard_bytes=60000)  # about two scenes a shard
+    part = json.load(open(glob.glob(os.path.join(folder, "index-part-*.json"))[0]))
+    journalled = {json.loads(x)["scene"] for x in open(_journal(folder)).read().splitlines()[1:]}
+    assert part["scenes"] and journalled
+    assert not journalled & set(part["scenes"]), "committed scenes are dropped from the journal when a shard closes"
+    s = convert(BlendedMVSConverter, raw, out, shard_bytes=60000)
+    assert s.exit_code == 0
+    _assert_same_as_fresh(raw, folder, tmp_path, shard_bytes=60000)
+
+
+def test_a_journal_line_cut_by_the_kill_is_ignored(raw, tmp_path, monkeypatch):
+    out = str(tmp_path / "out")
+    folder = os.path.join(out, "blendedmvs")
+    _crash_after(raw, out, 2, monkeypatch)
+    with open(_journal(folder), "a") as f:
+        f.write('{"scene": "000000000000000000000014", "ent')
+    reads = _counting_reads(monkeypatch)
+    s = convert(BlendedMVSConverter, raw, out)
+    assert s.exit_code == 0 and len(set(reads)) == 3
+    _assert_same_as_fresh(raw, folder, tmp_path)
