@@ -217,7 +217,9 @@ class PartRun:
         remove_other_partitionings(self.out_dir, self.name, self.opts.of)
         os.makedirs(self.staging.path, exist_ok=True)
         previous = self.manifest.read_previous()
-        self.staging.salvage_journal(self.out_dir, self.scenes, set(previous["scenes"]) if previous else set())
+        copied = self.staging.salvage_journal(self.out_dir, self.scenes, set(previous["scenes"]) if previous else set())
+        if copied:
+            tqdm.write(f"{self.name}: {len(copied)} scenes packed by the interrupted run copied back from its shards")
         for stale in glob.glob(os.path.join(self.out_dir, f"{self.prefix}-*.tar.tmp")) + \
                 glob.glob(os.path.join(self.staging.path, "*.tmp-*")):
             os.remove(stale)
@@ -321,16 +323,14 @@ class PartRun:
             self._pack_staged(scene, result, packer)
             return result
         speculative = SpeculativeScene(packer, scene.name)
-        src, src_path = None, None
+        src = None  # the scene's temporary staging tar (one path for all its frames)
         try:
             for path, row in pool.frames(scene):
                 if speculative.stopped:
                     continue
-                if path != src_path:
-                    if src is not None:
-                        src.close()
+                if src is None:
                     try:
-                        src, src_path = open(path, "rb"), path
+                        src = open(path, "rb")
                     except FileNotFoundError:  # already committed under its final name
                         speculative.stopped = True
                         continue
@@ -355,7 +355,7 @@ class PartRun:
         self._committed_to_packer(scene, info["entry"], packer)
 
     def _committed_to_packer(self, scene: SceneRef, entry: dict, packer: Packer) -> None:
-        """The scene is in the shards: journal it and drop its staged files (``StagingDir.write_journal``)."""
+        """The scene is in the shards: journal it and drop its staged files (the journal in ``staging``)."""
         manifest, failures = self.manifest, self.manifest.failures
         manifest.packed(scene.name, entry)
         packer.flush()

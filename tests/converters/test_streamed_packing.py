@@ -27,29 +27,27 @@ def _staged_scene(folder: str, name: str, lengths: list[int], seed: int) -> tupl
 
 
 def _pack(out: str, scenes, speculate: bool, target: int, stop_after: dict) -> tuple[dict, list]:
-    """Pack ``scenes`` [(name, staged path, entry or None for a failed scene, bytes)] into ``out``."""
+    """Pack ``scenes`` [(name, staged path, staged entry, bytes, failed)] into ``out``; a failed
+    scene's frames may be packed ahead (``speculate``) but it is not in the output."""
     os.makedirs(out)
     records = []
     p = packing.Packer(out, "t-p000of001", target, 0, records.append)
     placed = []
-    for name, path, entry, nbytes in scenes:
-        rows = [list(r) for r in entry["frames"]] if entry else []
+    for name, path, entry, nbytes, failed in scenes:
+        rows = [] if failed else [list(r) for r in entry["frames"]]
         if speculate:
             spec = packing.SpeculativeScene(p, name)
+            staged_rows = [list(r) for r in entry["frames"]]
             with open(path, "rb") as src:
-                staged_rows = [list(r) for r in (entry or _FAILED[name])["frames"]]
                 for r in staged_rows[:stop_after.get(name, len(staged_rows))]:
                     spec.add(src, r)
-            spec.finish(path, {"frames": rows} if entry else None, nbytes)
-        elif entry:
+            spec.finish(path, None if failed else {"frames": rows}, nbytes)
+        elif not failed:
             p.add_scene(name, path, {"frames": rows}, nbytes)
         placed.append([(r[2], r[3]) for r in rows])
     p.close_shard()
     files = {f: open(os.path.join(out, f), "rb").read() for f in sorted(os.listdir(out))}
     return files, [records, placed]
-
-
-_FAILED: dict[str, dict] = {}
 
 
 @pytest.mark.parametrize("seed", range(40))
@@ -64,12 +62,10 @@ def test_speculative_packing_equals_packing_finished_scenes(tmp_path, seed):
         name = f"s{i}"
         lengths = [rng.choice([512, 1024, 1536]) for _ in range(rng.randint(1, 5))]
         path, entry, nbytes = _staged_scene(str(staged), name, lengths, seed * 100 + i)
-        if rng.random() < 0.25:  # failed after some of its frames were packed
-            _FAILED[name] = entry
-            entry = None
+        failed = rng.random() < 0.25  # failed after some of its frames were packed
         if rng.random() < 0.2:  # its frame events stopped early (the staged tar was renamed under us)
             stop_after[name] = rng.randint(0, len(lengths))
-        scenes.append((name, path, entry, nbytes))
+        scenes.append((name, path, entry, nbytes, failed))
     a = _pack(str(tmp_path / "finished"), scenes, False, target, stop_after)
     b = _pack(str(tmp_path / "speculative"), scenes, True, target, stop_after)
     assert a == b
