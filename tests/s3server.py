@@ -35,6 +35,21 @@ def moto_command(port: int) -> list[str]:
     return [sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)]
 
 
+
+def _wait_until_answering(server, what: str, probe, timeout: float, interval: float) -> None:
+    """Call ``probe`` until it succeeds; stop the server and raise when it exits or times out."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if server.proc.poll() is not None:
+            raise RuntimeError(f"{what} exited with {server.proc.returncode}")
+        try:
+            probe()
+            return
+        except Exception:  # noqa: BLE001 - not answering yet (or, for weed, no volume yet): wait
+            time.sleep(interval)
+    server.stop()
+    raise RuntimeError(f"{what} did not answer on {server.endpoint} within {timeout} s")
+
 class S3Server:
     def __init__(self, port: int | None = None, settings: dict[str, str] | None = None):
         self.port = port or free_port()
@@ -48,17 +63,9 @@ class S3Server:
     def start(self, timeout: float = 30.0) -> "S3Server":
         self.proc = subprocess.Popen(moto_command(self.port), env=dict(os.environ, **self.settings),
                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.time() + timeout
-        while time.time() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"moto_server exited with {self.proc.returncode}")
-            try:
-                urllib.request.urlopen(self.endpoint + "/moto-api/", timeout=1).read()
-                return self
-            except OSError:
-                time.sleep(0.1)
-        self.stop()
-        raise RuntimeError(f"moto_server did not answer on {self.endpoint} within {timeout} s")
+        _wait_until_answering(self, "moto_server", lambda: urllib.request.urlopen(self.endpoint + "/moto-api/",
+                                                                                    timeout=1).read(), timeout, 0.1)
+        return self
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
@@ -113,17 +120,8 @@ class SeaweedServer(S3Server):
                f"-s3.port={self.port}", "-volume.max=64", "-master.volumeSizeLimitMB=1024",
                "-metricsPort=0"] + [f"-{k}={v}" for k, v in ports.items()]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.time() + timeout
-        while time.time() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"weed server exited with {self.proc.returncode}")
-            try:
-                self.make_bucket("mapshards-probe")
-                return self
-            except Exception:  # noqa: BLE001 - not answering (or no volume yet): wait
-                time.sleep(0.5)
-        self.stop()
-        raise RuntimeError(f"weed server did not answer on {self.endpoint} within {timeout} s")
+        _wait_until_answering(self, "weed server", lambda: self.make_bucket("mapshards-probe"), timeout, 0.5)
+        return self
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
