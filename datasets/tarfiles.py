@@ -9,9 +9,11 @@ copied verbatim into another tar, which is how scenes are packed into shards wit
 from __future__ import annotations
 
 import concurrent.futures
+import ctypes
 import hashlib
 import io
 import os
+import sys
 import tarfile
 
 from . import storage
@@ -75,6 +77,32 @@ class _HashBehind:
         self._pool.shutdown()
 
 
+WRITEBACK_BYTES = 16 << 20
+"""A durable writer starts the writeback of each this many bytes as they are written."""
+
+
+def _writeback_starter():
+    """``f(fd, offset, nbytes)`` starting asynchronous writeback of a file range (Linux
+    ``sync_file_range(SYNC_FILE_RANGE_WRITE)``), or None where there is none: it never waits and
+    never makes anything durable; ``fsync`` still does that."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.sync_file_range
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_int, ctypes.c_int64, ctypes.c_int64, ctypes.c_uint]
+    fn.restype = ctypes.c_int
+
+    def start(fd: int, offset: int, nbytes: int) -> None:
+        fn(fd, offset, nbytes, 2)  # SYNC_FILE_RANGE_WRITE; a failure only means no head start
+    return start
+
+
+_start_writeback = _writeback_starter()
+
+
 class HashingWriter:
     """Append-only file writer that tracks the position and the sha256 of everything written.
 
@@ -91,6 +119,7 @@ class HashingWriter:
         self._buffers = [bytearray() for _ in range(_RING if hash_behind and hashing else 1)]
         self._turn = 0
         self._behind = _HashBehind() if hash_behind and hashing else None
+        self._written_back = 0  # writeback of [0, this) has been started (durable files)
 
     def write(self, data: bytes) -> int:
         offset = self.size
@@ -100,6 +129,7 @@ class HashingWriter:
                 self._behind.wait()
             self._sha.update(data)
         self.size += len(data)
+        self._start_writeback()
         return offset
 
     def write_chunks(self, chunks: list[bytes]) -> tuple[int, int]:
@@ -133,7 +163,17 @@ class HashingWriter:
         self._behind.update(turn, self._sha, view)
         self._turn = (turn + 1) % len(self._buffers)
         self.size += length
+        self._start_writeback()
         return at
+
+    def _start_writeback(self) -> None:
+        """Durable files: ask the kernel to start writing what is written so far, every
+        ``WRITEBACK_BYTES``, so the fsync at close finds little left to write (the disk works while
+        the CPU converts, instead of after it)."""
+        if self.durable and self.size - self._written_back >= WRITEBACK_BYTES and _start_writeback is not None:
+            self._f.flush()
+            _start_writeback(self._f.fileno(), self._written_back, self.size - self._written_back)
+            self._written_back = self.size
 
     def flush(self) -> None:
         """Hand what was written to the OS, so another process can read it (no fsync)."""
@@ -153,6 +193,7 @@ class HashingWriter:
         self._f.flush()
         self._f.truncate(size)
         self._f.seek(size)
+        self._written_back = min(self._written_back, size)
         self.size, self._sha = size, sha
 
     def close(self) -> str | None:
