@@ -106,11 +106,11 @@ class BlendedMVSConverter(Converter):
         if (w, h) != (depth.shape[1], depth.shape[0]):
             raise ConversionError(self.rel(pfm_path), f"depth is {depth.shape[1]}x{depth.shape[0]} "
                                                       f"but the image is {w}x{h}")
-        if not np.isfinite(depth).all():
+        if depth.size and not (np.isfinite(depth.min()) and np.isfinite(depth.max())):  # min/max carry NaN
             raise ConversionError(self.rel(pfm_path), f"{int((~np.isfinite(depth)).sum())} non-finite depth values")
         return Frame(
             name=n, image=image, image_format="jpg", world_from_cam=invert_rigid(cam_from_world), K=K,
-            depth=np.maximum(depth, 0), valid=depth > 0,
+            depth=np.maximum(depth, 0, out=depth),  # valid where > 0 (the format's rule: no mask to pass)
             source_files=[self.rel(p) for p in (img_path, cam_path, pfm_path)],
             transforms=[{"op": "invert", "from": "cam_from_world", "file": "cams/*_cam.txt extrinsic"},
                         {"op": "flip_rows", "what": "depth", "why": "PFM rows are stored bottom-up"}],

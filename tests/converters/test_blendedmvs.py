@@ -85,15 +85,35 @@ def test_depth_size_mismatch_is_named(tmp_path):
     assert "10x10" in _damaged(s, victim)["error"]
 
 
-def test_nan_depth_drops_the_frame(tmp_path):
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_depth_drops_the_frame_naming_its_pfm(tmp_path, bad):
     truth = fake.write(str(tmp_path / "raw"), n_scenes=2, n_frames=2)
     victim = sorted(truth.scenes)[0]
     d = truth.scenes[victim].frames[0].depth.copy()
-    d[5, 5] = np.nan
+    d[5, 5] = d[7, 1] = bad
     from datasets import io
     io.write_pfm(tmp_path / "raw" / victim / "rendered_depth_maps" / "00000000.pfm", d)
     s = convert(BlendedMVSConverter, str(tmp_path / "raw"), str(tmp_path / "out"))
-    assert "non-finite" in _damaged(s, victim)["error"]
+    f = _damaged(s, victim)
+    assert f["file"] == f"{victim}/rendered_depth_maps/00000000.pfm"
+    assert "2 non-finite depth values" in f["error"]
+
+
+def test_negative_and_minus_zero_depth_are_stored_as_invalid_plus_zero(tmp_path):
+    truth = fake.write(str(tmp_path / "raw"), n_scenes=1, n_frames=2)
+    scene = sorted(truth.scenes)[0]
+    d = truth.scenes[scene].frames[0].depth.copy()
+    d[3, :10], d[4, :10] = -2.5, -0.0
+    from datasets import io
+    io.write_pfm(tmp_path / "raw" / scene / "rendered_depth_maps" / "00000000.pfm", d)
+    s = convert(BlendedMVSConverter, str(tmp_path / "raw"), str(tmp_path / "out"))
+    assert s.exit_code == 0 and not s.failures
+    from datasets.reader import ShardDataset
+    got = ShardDataset(str(tmp_path / "out" / "blendedmvs")).read_frame(scene, "00000000").depth
+    assert not np.signbit(got[3:5, :10]).any() and (got[3:5, :10] == 0).all()
+    keep = np.ones(d.shape, bool)
+    keep[3:5, :10] = False
+    np.testing.assert_array_equal(got[keep], d[keep])
 
 
 def test_a_scene_left_without_frames_fails(tmp_path):
