@@ -34,8 +34,10 @@ from datasets.geometry import check_shape, ray_directions
 
 from .ply import TriangleMesh, read_triangle_mesh
 
-# Rays per embree call: bounds the float64 temporaries (~100 bytes per ray).
-_CHUNK_RAYS = 1 << 20
+# Rays per embree call. Small enough that the float64 temporaries (~100 bytes per ray) stay in
+# cache, and that embree, which holds the GIL while it casts, lets a converter's encoding thread
+# in between calls (``Converter.encode_while_reading``); same depth for any size.
+_CHUNK_RAYS = 1 << 17
 # trimesh's tol.zero: a mesh whose bounding-box diagonal is below it is not rescaled; a ray direction
 # shorter than it is not normalised.
 _TOL_ZERO = float(np.finfo(np.float64).resolution * 100)

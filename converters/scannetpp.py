@@ -159,6 +159,7 @@ class ScanNetPPConverter(Converter):
     config_class = ScanNetPPConfig
     known_holes = (WITHHELD_TEST_IMAGE_HOLE,)
     max_side_depth = "rendered at the output camera"
+    encode_while_reading = True  # ray casting holds the GIL; the encoders run beside it
 
     def __init__(self, config: ScanNetPPConfig):
         super().__init__(config)

@@ -142,6 +142,10 @@ class ScanNetPPiPhoneConverter(Converter):
     config_class = ScanNetPPiPhoneConfig
     min_frames = 2
 
+    @property
+    def encode_while_reading(self) -> bool:
+        return self.config.depth_source == "mesh"  # ray casting holds the GIL; the encoders run beside it
+
     def __init__(self, config):
         super().__init__(config)
         if config.pose_source not in POSE_SOURCES:

@@ -7,6 +7,7 @@ fingerprint it was made with), written after the tar, so a present JSON means a 
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
 import os
 import traceback
@@ -226,23 +227,58 @@ class _FrameWriter:
             self.on_frame(self.writer.path, self.rows[-1])
 
 
-def _frames_per_frame(converter: Converter, scene: SceneRef, out: _FrameWriter, skipped: list, damaged: list):
-    """The per-frame contract: a bad frame costs that frame (recorded), never the scene."""
-    for ref in converter.list_frames(scene):
-        frame = None
-        try:
-            frame = converter.read_frame(scene, ref)
-            out.add(frame)
-        except DatasetHole as exc:
-            skipped.append(_skipped(scene, ref.name, exc))
-        except ConversionError as exc:
-            damaged.append(failure_record(scene, exc.file, exc.reason, frame=ref.name))
-        except FrameError as exc:
-            files = frame.source_files if frame is not None else []
-            damaged.append(failure_record(scene, ", ".join(files) or None, str(exc), frame=ref.name))
-        except Exception as exc:  # noqa: BLE001 - a library error on one frame's data costs that frame
-            file, reason = _unexpected(converter, exc)
-            damaged.append(failure_record(scene, file, reason, frame=ref.name))
+def _record_dropped(converter: Converter, scene: SceneRef, ref, frame, exc: Exception, skipped: list,
+                    damaged: list) -> None:
+    """Record a frame that could not be read or encoded: a known hole, or a damaged frame."""
+    if isinstance(exc, DatasetHole):
+        skipped.append(_skipped(scene, ref.name, exc))
+    elif isinstance(exc, ConversionError):
+        damaged.append(failure_record(scene, exc.file, exc.reason, frame=ref.name))
+    elif isinstance(exc, FrameError):
+        files = frame.source_files if frame is not None else []
+        damaged.append(failure_record(scene, ", ".join(files) or None, str(exc), frame=ref.name))
+    else:  # a library error on one frame's data costs that frame
+        file, reason = _unexpected(converter, exc)
+        damaged.append(failure_record(scene, file, reason, frame=ref.name))
+
+
+def _frames_per_frame(converter: Converter, scene: SceneRef, out: _FrameWriter, skipped: list, damaged: list,
+                      encoder: "concurrent.futures.Executor | None" = None):
+    """The per-frame contract: a bad frame costs that frame (recorded), never the scene.
+
+    With ``encoder`` (one thread), frame i is encoded and written while frame i + 1 is read: the
+    decoders and encoders release the GIL, so on a machine with a core to spare the two overlap.
+    Frames are still added one at a time and in order, and a dropped frame is recorded in the same
+    order as without it, so the staged bytes and the records are the same.
+    """
+    pending = None  # (ref, frame, future of out.add(frame))
+
+    def settle():
+        nonlocal pending
+        if pending is not None:
+            ref, frame, future = pending
+            pending = None
+            try:
+                future.result()
+            except Exception as exc:  # noqa: BLE001 - recorded against its frame
+                _record_dropped(converter, scene, ref, frame, exc, skipped, damaged)
+
+    try:
+        for ref in converter.list_frames(scene):
+            frame = None
+            try:
+                frame = converter.read_frame(scene, ref)
+                if encoder is None:
+                    out.add(frame)
+                    continue
+            except Exception as exc:  # noqa: BLE001 - recorded against its frame
+                settle()
+                _record_dropped(converter, scene, ref, frame, exc, skipped, damaged)
+                continue
+            settle()
+            pending = (ref, frame, encoder.submit(out.add, frame))
+    finally:
+        settle()
 
 
 def stage_scene(converter: Converter, scene: SceneRef, staging: StagingDir, opts: "RunOptions",
@@ -269,7 +305,11 @@ def stage_scene(converter: Converter, scene: SceneRef, staging: StagingDir, opts
     damaged: list[dict] = []
     try:
         try:
-            _frames_per_frame(converter, scene, out, skipped, damaged)
+            if converter.encode_while_reading:
+                with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="encode") as encoder:
+                    _frames_per_frame(converter, scene, out, skipped, damaged, encoder)
+            else:
+                _frames_per_frame(converter, scene, out, skipped, damaged)
         except DatasetHole as exc:
             if out.rows or skipped or damaged:
                 raise  # a hole met after frames were read is a bug in the converter, not a scene skip
