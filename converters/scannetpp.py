@@ -266,7 +266,7 @@ class ScanNetPPConverter(Converter):
         depth[~inside] = 0
         return Frame(
             name=name, image=image, world_from_cam=world_from_cam, K=K,
-            depth=depth, valid=depth > 0, masks=masks,
+            depth=depth, masks=masks,  # valid where > 0 (the caster gives 0 on a miss)
             source_files=sources + [self.rel(json_path), self.rel(mesh_path)],
             transforms=[
                 {"op": "camera_axes", "from": "opengl", "file": "nerfstudio/transforms.json transform_matrix"},
