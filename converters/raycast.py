@@ -71,8 +71,10 @@ class MeshRaycaster:
         check_shape("faces", faces, (None, 3))
         self.vertices, self.faces = vertices, faces
         # Each triangle's plane n . p = offset, n unit (0 for a degenerate triangle), float64.
-        v0 = vertices[faces[:, 0]]
-        e1, e2 = vertices[faces[:, 1]] - v0, vertices[faces[:, 2]] - v0
+        corners = np.ascontiguousarray(faces.T)  # np.take of a contiguous index row: ~6x fancy indexing
+        v0 = np.take(vertices, corners[0], axis=0)
+        e1, e2 = np.take(vertices, corners[1], axis=0) - v0, np.take(vertices, corners[2], axis=0) - v0
+        del corners
         normals = np.empty_like(e1)  # e1 x e2, in np.cross's order of operations
         for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
             np.multiply(e1[:, j], e2[:, k], out=normals[:, i])
@@ -151,12 +153,14 @@ class MeshRaycaster:
                 rays, d = slice(start, start + len(chunk)), chunk
             else:
                 hit = np.flatnonzero(tri >= 0)
+                if len(hit) == 0:  # the whole chunk missed: its depth stays 0
+                    continue
                 rays, tri, d = start + hit, tri[hit], chunk[hit]
-            n = self._normals[tri]
+            n = np.take(self._normals, tri, axis=0)
             n_dot_d = np.einsum("ij,ij->i", n, d)
             # The ray c + t d meets the plane at t = (offset - n . c) / (n . d); z-depth = t (d . axis).
             with np.errstate(divide="ignore", invalid="ignore"):
-                t = (self._offsets[tri] - n @ centre) / n_dot_d
+                t = (np.take(self._offsets, tri) - n @ centre) / n_dot_d
             # Drop rays almost parallel to the plane: |n . d| < 1e-12 |d|. The row norms are computed
             # only when some |n . d| is under the bound 1e-12 * 2 max|d_i| >= 1e-12 |d| (rarely).
             if (np.abs(n_dot_d) < 1e-12 * (2 * np.abs(d).max())).any():

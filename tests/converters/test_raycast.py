@@ -94,3 +94,17 @@ def test_rays_are_made_again_for_another_camera():
     for k, (w, h) in [(K, (32, 24)), (K2, (32, 24)), (K2, (16, 12)), (K, (32, 24))]:
         want = caster.z_depth_of_rays(ray_directions(k, w, h), np.eye(4))
         np.testing.assert_array_equal(caster.z_depth(k, np.eye(4), w, h), want)
+
+
+def test_chunks_that_miss_entirely_are_zero_and_chunking_changes_nothing(monkeypatch):
+    """Rays are cast in chunks: a chunk whose every ray misses (the sky above a small object, a
+    camera looking away) is all zeros, and the depth is the same for any chunk size."""
+    from converters import raycast
+    caster = MeshRaycaster(square(3.0, half=0.3, offset=(0.0, 0.6, 0.0)))  # only the lower rows see it
+    whole = caster.z_depth(K, np.eye(4), 32, 24)
+    assert whole[:10].max() == 0 and (whole[14:] > 0).any()
+    away = make_rigid(rotation_from_axis_angle(np.array([0.0, np.pi, 0.0])), np.zeros(3))
+    for chunk in (1, 7, 32, 100, 10**6):
+        monkeypatch.setattr(raycast, "_CHUNK_RAYS", chunk)
+        np.testing.assert_array_equal(caster.z_depth(K, np.eye(4), 32, 24).view(np.uint32), whole.view(np.uint32))
+        assert not caster.z_depth(K, away, 32, 24).any()
