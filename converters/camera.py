@@ -180,17 +180,34 @@ class UndistortionMaps:
     """remap_nearest's flat source index of every target pixel, by source (height, width)."""
 
 
+_MAP_BLOCK_PIXELS = 1 << 16
+"""undistortion_maps projects this many target pixels at a time: its float64 temporaries stay in
+cache and are not faulted in afresh for a whole image (every model's ``project`` is per point, so
+the maps are the same for any block size)."""
+
+
 def undistortion_maps(model: CameraModel, K_new: np.ndarray, width: int, height: int) -> UndistortionMaps:
     """Maps from a pinhole target (K_new, width x height) into the distorted source ``model``."""
     K_new = check_shape("K_new", K_new, (3, 3))
-    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    rays = np.stack([(u - K_new[0, 2]) / K_new[0, 0], (v - K_new[1, 2]) / K_new[1, 1], np.ones_like(u)], -1)
-    src = model.project(rays.reshape(-1, 3)).reshape(height, width, 2)
-    mx, my = src[..., 0], src[..., 1]
-    valid = np.isfinite(mx) & np.isfinite(my) & (mx >= -0.5) & (mx <= model.width - 0.5) & \
-        (my >= -0.5) & (my <= model.height - 0.5)
-    mx = np.where(valid, mx, -1e4).astype(np.float32)
-    my = np.where(valid, my, -1e4).astype(np.float32)
+    mx = np.empty((height, width), np.float32)
+    my = np.empty((height, width), np.float32)
+    valid = np.empty((height, width), bool)
+    x = (np.arange(width, dtype=np.float64) - K_new[0, 2]) / K_new[0, 0]
+    rows = max(1, _MAP_BLOCK_PIXELS // max(width, 1))
+    for top in range(0, height, rows):
+        v = np.arange(top, min(top + rows, height), dtype=np.float64)
+        rays = np.empty((len(v), width, 3))
+        rays[..., 0] = x
+        rays[..., 1] = ((v - K_new[1, 2]) / K_new[1, 1])[:, None]
+        rays[..., 2] = 1.0
+        src = model.project(rays.reshape(-1, 3)).reshape(len(v), width, 2)
+        bx, by = src[..., 0], src[..., 1]
+        ok = np.isfinite(bx) & np.isfinite(by) & (bx >= -0.5) & (bx <= model.width - 0.5) & \
+            (by >= -0.5) & (by <= model.height - 0.5)
+        block = slice(top, top + len(v))
+        valid[block] = ok
+        mx[block] = np.where(ok, bx, -1e4)
+        my[block] = np.where(ok, by, -1e4)
     return UndistortionMaps(mx, my, valid, K_new.astype(np.float64), width, height)
 
 

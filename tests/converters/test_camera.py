@@ -96,3 +96,22 @@ def test_remap_nearest_takes_the_pixel_under_each_ray_for_every_source_size():
         got = camera.remap_nearest(src, maps)
         assert got.shape == want.shape
         np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("block", [1, 7, 96 * 3 + 5, 10**9])
+def test_undistortion_maps_are_the_same_for_any_block_of_pixels(monkeypatch, block):
+    """The maps are projected a block of pixels at a time; every block size gives the one-block maps."""
+    fish = camera.OpenCVFisheye(96, 72, 40.0, 41.0, 47.3, 35.8, 0.05, -0.01, 0.002, -0.0005)
+    radial = camera.OpenCV(80, 60, 50.0, 52.0, 39.2, 30.1, -0.35, 0.12, 0.001, -0.002, 0.01)
+    K_new = np.array([[12.0, 0, 47.5], [0, 13, 35.5], [0, 0, 1]])  # wide: some target pixels fall outside
+    whole = {}
+    monkeypatch.setattr(camera, "_MAP_BLOCK_PIXELS", 10**9)
+    for model in (fish, radial):
+        whole[type(model).__name__] = camera.undistortion_maps(model, K_new, 96, 71)
+    monkeypatch.setattr(camera, "_MAP_BLOCK_PIXELS", block)
+    for model in (fish, radial):
+        got, ref = camera.undistortion_maps(model, K_new, 96, 71), whole[type(model).__name__]
+        assert not ref.valid.all() and ref.valid.any()
+        for f in ("map_x", "map_y", "valid"):
+            np.testing.assert_array_equal(getattr(got, f), getattr(ref, f))
+        assert got.map_x.dtype == np.float32 and got.valid.dtype == bool
