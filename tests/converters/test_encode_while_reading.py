@@ -111,3 +111,22 @@ def test_frame_i_is_encoded_while_frame_i_plus_1_is_read(tmp_path, monkeypatch):
     assert len(result["ok"]["frames"]) == len(plan)
     assert overlapped == {f"{i:02d}": True for i in range(len(plan) - 1)}
     assert threading.get_ident() not in threads
+
+
+def test_scannetpp_encodes_while_reading_in_forked_workers_with_the_bytes_of_the_plain_loop(tmp_path, monkeypatch):
+    """ScanNet++ DSLR (ray casting) opts in; in two forked workers, and in-process, its shards are
+    those of the plain loop."""
+    from converters.scannetpp import ScanNetPPConverter
+    from fakes import scannetpp as fake_scannetpp
+    from tests.converters.harness import convert, shard_bytes
+    raw = str(tmp_path / "raw")
+    fake_scannetpp.write(raw, n_scenes=2, n_frames=3)
+    assert ScanNetPPConverter(ScanNetPPConverter.config_class(root=raw)).encode_while_reading
+    runs = {}
+    for name, workers in (("in_process", 1), ("forked", 2)):
+        s = convert(ScanNetPPConverter, raw, str(tmp_path / name), workers=workers)
+        assert s.exit_code == 0 and s.frames == 7  # 2 x (3 + 1 test frame), one scene in nvs_test
+        runs[name] = shard_bytes(str(tmp_path / name / "scannetpp"))
+    monkeypatch.setattr(ScanNetPPConverter, "encode_while_reading", False)
+    convert(ScanNetPPConverter, raw, str(tmp_path / "plain"), workers=1)
+    assert runs["in_process"] == runs["forked"] == shard_bytes(str(tmp_path / "plain" / "scannetpp"))
