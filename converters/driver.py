@@ -50,6 +50,7 @@ import textwrap
 import time
 
 import OpenEXR
+import threadpoolctl
 from tqdm import tqdm
 
 from datasets import cli
@@ -183,10 +184,14 @@ def run(converter: Converter, opts: RunOptions) -> Summary:
     threads = OpenEXR.global_thread_count()
     OpenEXR.set_global_thread_count((os.cpu_count() or 1) if opts.workers <= 1 and opts.depth_compression == "zip" else 0)
     try:
-        if storage.is_url(opts.out):  # s3://bucket/prefix: a local mirror kept in step with the bucket
-            from . import remote
-            return remote.run(converter, opts, PartRun)
-        return PartRun(converter, opts).run()
+        # numpy's BLAS on one thread (inherited by forked workers; spawned ones set it themselves):
+        # its threads busy-wait after each large matmul (a frame's rays), taking the cores that
+        # the other workers, the packer and the encoding thread need.
+        with threadpoolctl.threadpool_limits(1, user_api="blas"):
+            if storage.is_url(opts.out):  # s3://bucket/prefix: a local mirror kept in step with the bucket
+                from . import remote
+                return remote.run(converter, opts, PartRun)
+            return PartRun(converter, opts).run()
     finally:
         OpenEXR.set_global_thread_count(threads)  # process-wide: leave it as the caller had it
 

@@ -6,7 +6,8 @@ converter already imported; a spawned one pays a fresh interpreter and the impor
 ``benchmarks/convert_throughput.py``), which is most of a short run. The parent's threads do not
 survive a fork; the libraries whose pools we use are set up for it before forking: OpenCV runs
 one thread (``cv2.setNumThreads`` *inside* a forked child whose parent used the pool can deadlock,
-so it is set in the parent), and the driver has already set OpenEXR's pool to no threads.
+so it is set in the parent), and the driver has already set OpenEXR's pool to no threads and numpy's
+BLAS to one.
 
 Progress: a worker posts ``(scene_key, tmp_tar_path, row)`` after each frame is in its scene's
 temporary staging tar (flushed), and ``(scene_key, None, None)`` once the scene is finished (after
@@ -22,6 +23,7 @@ import os
 from typing import Iterator
 
 import cv2
+import threadpoolctl
 
 from datasets import malloc
 from datasets.format import SceneRef
@@ -45,6 +47,7 @@ def _init(events, method: str) -> None:
     _events = events
     if method != "fork":  # a fresh process: what the driver set in its own
         cv2.setNumThreads(1)  # one worker, one core
+        threadpoolctl.threadpool_limits(1, user_api="blas")
         malloc.keep_freed_memory()
 
 
