@@ -7,7 +7,8 @@ measures, in the same run,
 
 - the conversion (the whole driver, 1 worker: decode, undistort, ray cast, encode, pack);
 - the ray caster alone: ``MeshRaycaster.z_depth`` on every converted frame's camera (the same
-  rays), mesh loading and BVH building excluded;
+  rays), mesh loading and BVH building excluded; timed with numpy's BLAS as found and on one
+  thread (as the conversion runs it), and the faster of the two is the baseline;
 
 and prints frames per second of both and the ratio (target: conversion >= 0.8x the ray caster).
 The conversion also pays loading the mesh and building its BVH once per scene, measured in the
@@ -44,6 +45,7 @@ import tempfile
 import time
 
 import numpy as np
+import threadpoolctl
 import trimesh
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -109,7 +111,7 @@ def main(argv=None) -> int:
             caster.z_depth(np.array([[100.0, 0, 2], [0, 100, 2], [0, 0, 1]]), np.eye(4), 4, 4)
             t_setup = time.perf_counter() - t0
             for comp in args.depth_compression:
-                t_conv, t_cast = [], []
+                t_conv, t_cast, t_cast_1 = [], [], []
                 for rep in range(args.repeat):  # alternating, so a change in load hits both
                     out = os.path.join(work, f"out-{n_frames}-{comp}")
                     t0 = time.perf_counter()
@@ -120,16 +122,19 @@ def main(argv=None) -> int:
                         raise RuntimeError(f"conversion failed: {s.failures[:2]}")
                     ds = ShardDataset(os.path.join(out, "scannetpp"))
                     cams = [(f.K, f.world_from_cam) for f in (ds.read_frame(scene, n) for n in ds.scene(scene).frame_names)]
-                    t0 = time.perf_counter()
-                    for K, T in cams:
-                        caster.z_depth(K, T, WIDTH, HEIGHT)
-                    t_cast.append(time.perf_counter() - t0)
+                    for blas, times in ((None, t_cast), (1, t_cast_1)):  # numpy's BLAS as found, and on one thread
+                        with threadpoolctl.threadpool_limits(blas, user_api="blas"):
+                            t0 = time.perf_counter()
+                            for K, T in cams:
+                                caster.z_depth(K, T, WIDTH, HEIGHT)
+                            times.append(time.perf_counter() - t0)
                     shutil.rmtree(out, ignore_errors=True)
-                n, conv, cast = len(cams), float(np.median(t_conv)), float(np.median(t_cast))
+                n, conv = len(cams), float(np.median(t_conv))
+                cast = min(float(np.median(t_cast)), float(np.median(t_cast_1)))  # the faster caster
                 print(f"{comp:<6} {n:>6} {t_setup:>7.2f} {n / conv:>12.3f} {n / cast:>12.3f} "
                       f"{cast / conv:>6.2f} {(cast + t_setup) / conv:>11.2f} {cast / (conv - t_setup):>11.2f}  "
-                      f"(convert s {' '.join(f'{t:.2f}' for t in t_conv)}; raycast s {' '.join(f'{t:.2f}' for t in t_cast)})",
-                      flush=True)
+                      f"(convert s {' '.join(f'{t:.2f}' for t in t_conv)}; raycast s {' '.join(f'{t:.2f}' for t in t_cast)}, "
+                      f"BLAS on 1 thread {' '.join(f'{t:.2f}' for t in t_cast_1)})", flush=True)
             shutil.rmtree(raw, ignore_errors=True)
         load = os.getloadavg()
         print(f"# load at the end {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
