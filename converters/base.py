@@ -92,10 +92,10 @@ class Converter:
     ``output_size`` directly, so the driver has nothing left to downscale. None: the driver
     downscales what ``read_frame`` returns."""
     encode_while_reading: bool = False
-    """True for a converter whose ``read_frame`` is long and mostly outside OpenCV and the file
-    writes (ray casting a mesh): the staging loop then encodes and writes frame i on a thread
-    while frame i + 1 is read, so the encoders (which release the GIL) run beside it. Same bytes
-    either way; off by default, as for a short ``read_frame`` the hand-offs cost more than they hide."""
+    """True for a converter whose ``read_frame`` is long and spends most of it holding the GIL
+    (ray casting a mesh): the staging loop then encodes and writes frame i on a thread while
+    frame i + 1 is read, so the encoders (which release the GIL) run beside it. Same bytes either
+    way; off by default, as for a short ``read_frame`` the hand-offs cost more than they hide."""
 
     def __init__(self, config: ConverterConfig):
         self.config = config

@@ -83,8 +83,8 @@ WRITEBACK_BYTES = 16 << 20
 
 def _writeback_starter():
     """``f(fd, offset, nbytes)`` starting asynchronous writeback of a file range (Linux
-    ``sync_file_range(SYNC_FILE_RANGE_WRITE)``), or None where there is none: it never waits and
-    never makes anything durable; ``fsync`` still does that."""
+    ``sync_file_range(SYNC_FILE_RANGE_WRITE)``), or None where there is none. It does not wait for
+    the disk and makes nothing durable: the ``fsync`` at close still does that."""
     if not sys.platform.startswith("linux"):
         return None
     try:
