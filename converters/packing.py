@@ -50,18 +50,22 @@ class Packer:
         with open(tar_path, "rb") as src:
             for row in entry["frames"]:
                 _, _, _, offset, length = row
-                if self.writer is None:
-                    self._open()
-                elif self.samples and self.writer.size + length > self.target:
+                if self.writer is not None and self.samples and self.writer.size + length > self.target:
                     self.close_shard()
-                    self._open()
-                if not self.scenes_in_shard or self.scenes_in_shard[-1] != scene_name:
-                    self.scenes_in_shard.append(scene_name)
                 try:
-                    row[2], row[3] = self.name, self.writer.copy_from(src, offset, length)
+                    row[2], row[3] = self.append(scene_name, src, offset, length)
                 except ValueError:
                     raise ValueError(f"{tar_path}: staged scene truncated") from None
-                self.samples += 1
+
+    def append(self, scene_name: str, src, offset: int, length: int) -> tuple[str, int]:
+        """Copy one staged frame to the open shard (opened if none is); returns (shard name, offset in it)."""
+        if self.writer is None:
+            self._open()
+        if not self.scenes_in_shard or self.scenes_in_shard[-1] != scene_name:
+            self.scenes_in_shard.append(scene_name)
+        at = self.writer.copy_from(src, offset, length)
+        self.samples += 1
+        return self.name, at
 
     def flush(self) -> None:
         """Hand the open shard's bytes to the OS (a restart after a kill reads them back)."""
@@ -108,13 +112,8 @@ class SpeculativeScene:
         if self.stopped or self._start + self._bytes + length > p.target:
             self.stopped = True
             return
-        if p.writer is None:
-            p._open()
-        if not p.scenes_in_shard or p.scenes_in_shard[-1] != self.scene_name:
-            p.scenes_in_shard.append(self.scene_name)
-        self.placed.append((row, p.name, p.writer.copy_from(src, row[3], length)))
+        self.placed.append((row, *p.append(self.scene_name, src, row[3], length)))
         self._bytes += length
-        p.samples += 1
 
     def finish(self, tar_path: str | None, entry: dict | None, scene_bytes: int = 0) -> bool:
         """The scene is done: ``entry`` and its staged tar, or None when it will not be in the output.

@@ -2,6 +2,7 @@
 
 ``read_triangle_mesh(path) -> TriangleMesh(vertices (V, 3) float64, faces (F, 3) int64)``, in file
 order, nothing merged, reordered or dropped: the same arrays as ``trimesh.load(path, process=False)``.
+``load_triangle_mesh`` takes other formats too (through trimesh).
 
 Fast path: ``binary_little_endian`` or ``binary_big_endian``; every element has fixed-size records
 except ``face``, whose one list property (``vertex_indices`` or ``vertex_index``) holds 3 indices in
@@ -46,6 +47,12 @@ def read_triangle_mesh(path: str) -> TriangleMesh:
         return _parse_binary(data, path)
     except _Fallback:
         return _trimesh_load(path)
+
+
+def load_triangle_mesh(path: str) -> TriangleMesh:
+    """Any mesh file exactly as stored (no vertex merging or reordering): PLY through
+    ``read_triangle_mesh``, other formats (OBJ, ...) through trimesh."""
+    return read_triangle_mesh(path) if path.lower().endswith(".ply") else _trimesh_load(path)
 
 
 def _trimesh_load(path: str) -> TriangleMesh:

@@ -32,7 +32,7 @@ from embreex.mesh_construction import TriangleMesh as _EmbreeTriangles
 
 from datasets.geometry import check_shape, ray_directions
 
-from .ply import TriangleMesh, read_triangle_mesh
+from .ply import load_triangle_mesh
 
 # Rays per embree call. Small enough that the float64 temporaries (~100 bytes per ray) stay in
 # cache, and that embree, which holds the GIL while it casts, lets a converter's encoding thread
@@ -69,7 +69,6 @@ class MeshRaycaster:
             raise ValueError("need a triangle mesh with at least one face")
         check_shape("vertices", vertices, (None, 3))
         check_shape("faces", faces, (None, 3))
-        self.vertices, self.faces = vertices, faces
         # Each triangle's plane n . p = offset, n unit (0 for a degenerate triangle), float64.
         corners = np.ascontiguousarray(faces.T)  # np.take of a contiguous index row: ~6x fancy indexing
         v0 = np.take(vertices, corners[0], axis=0)
@@ -101,17 +100,9 @@ class MeshRaycaster:
 
     @classmethod
     def from_file(cls, path: str) -> "MeshRaycaster":
-        """Load a mesh file exactly as stored: no vertex merging or reordering.
-
-        PLY through ``converters.ply`` (numpy; trimesh for layouts it does not read), other formats
-        (OBJ, ...) through trimesh.
-        """
-        if path.lower().endswith(".ply"):
-            return cls(read_triangle_mesh(path))
-        import trimesh
-
-        mesh = trimesh.load(path, process=False, force="mesh")
-        return cls(TriangleMesh(mesh.vertices, mesh.faces))
+        """Load a mesh file exactly as stored (``converters.ply.load_triangle_mesh``: PLY with numpy,
+        other formats through trimesh)."""
+        return cls(load_triangle_mesh(path))
 
     def first_triangles(self, centre: np.ndarray, directions: np.ndarray) -> np.ndarray:
         """(n,) int32 index of the first triangle each ray centre + t directions (n, 3), t >= 0, hits; -1 on a miss.

@@ -49,6 +49,10 @@ def _write_json_cache(path: str, obj) -> None:
     os.replace(tmp, path)
 
 
+def _journal_line(scene_name: str, entry: dict) -> str:
+    return json.dumps({"scene": scene_name, "entry": entry}, separators=(",", ":")) + "\n"
+
+
 class StagingDir:
     """The staging folder of one part: where scenes wait between conversion and packing."""
 
@@ -123,12 +127,12 @@ class StagingDir:
         with open(tmp, "w") as f:
             f.write(json.dumps({"fingerprint": self.fingerprint}, separators=(",", ":")) + "\n")
             for name, entry in pending.items():
-                f.write(json.dumps({"scene": name, "entry": entry}, separators=(",", ":")) + "\n")
+                f.write(_journal_line(name, entry))
         os.replace(tmp, path)
 
     def append_journal(self, name: str, entry: dict) -> None:
         with open(os.path.join(self.path, self.JOURNAL), "a") as f:
-            f.write(json.dumps({"scene": name, "entry": entry}, separators=(",", ":")) + "\n")
+            f.write(_journal_line(name, entry))
 
     def _read_journal(self, path: str) -> dict[str, dict]:
         """The journal's scenes if it was written with these options; a line cut by a kill is ignored."""
